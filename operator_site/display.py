@@ -1,29 +1,44 @@
-"""The predictive display, logged to rerun: always to an ``.rrd`` file, optionally
-live to a viewer.
+"""The predictive display, logged to rerun: always to an ``.rrd`` file, and live
+to a spawned viewer, a running one, or the web viewer.
 
-Entities (a top view of the world, REP 103 axes, metres):
+Entities (REP 103 axes, metres, seconds of run time on the ``time`` timeline):
 
-* ``world/robots/<name>``: the robot drawn at each pose (truth, the delayed
-  measurement as a naive display shows it, the EKF, the AS-EKF), a box with a
-  heading arrow at ``world/headings/<name>``;
-* ``world/paths/<name>``: the path of each;
+* ``world/room/walls``, ``world/room/furniture`` (static), ``world/people``
+  (their scripted positions now);
+* ``world/robots/<name>``: the robot drawn at each pose — ``measured`` (the
+  delayed pose, what a naive display shows), ``asekf`` (the estimate of now),
+  ``landing`` (where the command being sent now takes effect), ``ekf`` (the
+  baseline), ``truth`` when present, and any other estimator run; their
+  headings at ``world/headings``, their paths at ``world/paths/<name>``;
+* ``world/covariance``: the AS-EKF's 3-sigma position ellipse;
+* ``camera/delayed``: the robot's camera frame as it arrives (late);
+  ``camera/predicted``: the view rendered now from the AS-EKF pose in the
+  operator's copy of the known room (the paper's simulation-based display);
 * ``errors/<name>``: position error against truth (mm);
-* ``link/delay_ms``: age of the newest delayed pose.
+  ``delays/uplink``, ``delays/downlink``, ``delays/feedback_age`` (ms);
+  ``loss/downlink`` (%); ``nis/<name>``;
+* ``status``: the link state (robot alive, feedback age, stale warning);
+  ``events``: link and robot events as a log.
 
-The display is logged at the display rate, not at the estimator's tick rate:
-a ``rr.log`` costs about 0.35 ms and must not steal the estimator's time.
+Logging must not steal the estimator's time: a ``rr.log`` costs about 0.1 to
+0.4 ms. The display is logged at the display rate, the plots are buffered and
+sent as columns, and each frame is split into small pieces of which the
+control loop runs one per tick (:meth:`Display.pump`), so that no tick carries
+more than one or two rerun calls.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from tp_common.config import RobotConfig
+from tp_common.config import RobotConfig, RoomConfig
 
 #: Colours of the poses on the display.
 COLORS: dict[str, tuple[int, int, int]] = {
@@ -31,6 +46,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
     "measured": (230, 70, 60),
     "ekf": (240, 170, 30),
     "asekf": (60, 130, 240),
+    "landing": (0, 220, 230),
     "asekf_pmf": (150, 90, 230),
     "replay": (230, 230, 230),
     "dead_reckoning": (120, 120, 120),
@@ -40,6 +56,7 @@ LABELS = {
     "measured": "delayed measurement",
     "ekf": "EKF (baseline)",
     "asekf": "AS-EKF (now)",
+    "landing": "command lands here",
     "asekf_pmf": "AS-EKF, lag pmf",
     "replay": "replay EKF",
     "dead_reckoning": "dead reckoning",
@@ -47,8 +64,10 @@ LABELS = {
 _SOLID = rr.components.FillMode.Solid
 _WIRE = rr.components.FillMode.MajorWireframe
 #: How often the buffered plots are sent (s of display time).
-PATH_PERIOD_S = 0.5
-
+PLOT_PERIOD_S = 0.5
+#: Scale of the covariance ellipse (standard deviations).
+ELLIPSE_SIGMA = 3.0
+_ELLIPSE_T = np.linspace(0.0, 2.0 * math.pi, 49)
 
 LEGEND = """\
 **Top view** (metres; x right, y up). Each box is the robot at one pose:
@@ -56,29 +75,48 @@ LEGEND = """\
 - **green**: ground truth, where the robot really is
 - **red**: the delayed measurement, what a naive display shows
 - **orange**: the EKF baseline, fusing late poses as if current
-- **blue, solid**: the AS-EKF, the robot *now*
+- **blue, solid**: the AS-EKF, the robot *now* (ring: its 3-sigma ellipse)
+- **cyan**: where the command being sent now will take effect
 
-Arrows show the headings, lines the paths so far.
+**Camera**: left, the robot's frame as it arrives (late); right, the view
+from the AS-EKF pose now, rendered from the known room.
 """
 
 
 def blueprint() -> rrb.Blueprint:
-    """The default layout: the top view beside the error and delay plots; the
-    viewer follows the newest data (live) or opens at the end (a file)."""
+    """The default layout: top view and the two camera views on the left, the
+    link status and plots on the right; the viewer follows the newest data."""
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(
-                name="Top view",
-                origin="world",
-                eye_controls=rrb.EyeControls3D(
-                    position=(1.0, 0.75, 4.0), look_target=(1.0, 0.75, 0.0), eye_up=(0.0, 1.0, 0.0)
+            rrb.Vertical(
+                rrb.Spatial3DView(
+                    name="Top view",
+                    origin="world",
+                    eye_controls=rrb.EyeControls3D(
+                        position=(1.0, 0.75, 5.5),
+                        look_target=(1.0, 0.75, 0.0),
+                        eye_up=(0.0, 1.0, 0.0),
+                    ),
                 ),
+                rrb.Horizontal(
+                    rrb.Spatial2DView(name="Camera (delayed)", origin="camera/delayed"),
+                    rrb.Spatial2DView(name="Predicted view (now)", origin="camera/predicted"),
+                ),
+                row_shares=[3, 2],
             ),
             rrb.Vertical(
+                rrb.TextDocumentView(name="Link status", origin="status"),
                 rrb.TimeSeriesView(name="Position error (mm)", origin="errors"),
-                rrb.TimeSeriesView(name="Feedback age (ms)", origin="link"),
-                rrb.TextDocumentView(name="Legend", origin="legend"),
-                row_shares=[3, 2, 2],
+                rrb.TimeSeriesView(name="Delays (ms)", origin="delays"),
+                rrb.Horizontal(
+                    rrb.TimeSeriesView(name="Downlink loss (%)", origin="loss"),
+                    rrb.TimeSeriesView(name="NIS", origin="nis"),
+                ),
+                rrb.Tabs(
+                    rrb.TextDocumentView(name="Legend", origin="legend"),
+                    rrb.TextLogView(name="Events", origin="events"),
+                ),
+                row_shares=[1, 3, 2, 2, 2],
             ),
             column_shares=[3, 2],
         ),
@@ -94,90 +132,194 @@ class Display:
     ----------
     rrd_path : file the recording is saved to.
     robot : robot dimensions, to draw it.
-    viewer : ``"none"``, ``"spawn"`` (start a native viewer) or a gRPC URL to
+    room : the known room, drawn in the top view.
+    viewer : ``"none"``, ``"spawn"`` (start a native viewer), ``"web"`` (serve
+        the web viewer; its address is in :attr:`viewer_url`) or a gRPC URL to
         connect to a running viewer.
+    web_port, grpc_port : ports of the web viewer and its gRPC server.
     """
 
-    def __init__(self, rrd_path: Path, robot: RobotConfig, viewer: str = "none") -> None:
+    def __init__(
+        self,
+        rrd_path: Path,
+        robot: RobotConfig,
+        room: RoomConfig,
+        viewer: str = "none",
+        *,
+        web_port: int = 9090,
+        grpc_port: int = 9876,
+    ) -> None:
         self.rrd_path = rrd_path
+        self.viewer_url = ""
         self._rec = rr.RecordingStream("telepresence_operator")
-        sinks: list[rr.FileSink | rr.GrpcSink] = [rr.FileSink(str(rrd_path))]
+        sinks: list[rr.FileSink | rr.GrpcSink | rr.GrpcServerSink] = [rr.FileSink(str(rrd_path))]
         if viewer == "spawn":
             rr.spawn(connect=False)
             sinks.append(rr.GrpcSink())
+        elif viewer == "web":
+            server = rr.GrpcServerSink("127.0.0.1", grpc_port)
+            sinks.append(server)
         elif viewer != "none":
             sinks.append(rr.GrpcSink(viewer))
         self._rec.set_sinks(*sinks, default_blueprint=blueprint())
+        if viewer == "web":
+            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server.uri)
+            self.viewer_url = f"http://127.0.0.1:{web_port}/?url={server.uri}"
         self._half = (robot.base_length_m / 2, robot.base_width_m / 2, 0.05)
-        self._paths: dict[str, list[tuple[float, float]]] = {n: [] for n in COLORS}
+        self._paths: dict[str, list[tuple[float, float]]] = {}
         self._series: dict[str, list[tuple[float, float]]] = {}
-        self._last_flush_t = -math.inf
+        self._pieces: deque[Callable[[], None]] = deque()
+        self._last_plot_t = -math.inf
         self._frames = 0
-        self._log_static()
+        self._status = ""
+        self._log_static(room)
 
-    def _log_static(self) -> None:
+    def _log_static(self, room: RoomConfig) -> None:
         rec = self._rec
         rec.log("world/origin", rr.Arrows3D(origins=[[0, 0, 0]] * 2,
                 vectors=[[0.3, 0, 0], [0, 0.3, 0]],
                 colors=[(255, 0, 0), (0, 255, 0)]), static=True)  # fmt: skip
+        ox, oy = room.origin_m
+        sx, sy = room.size_m
+        t, h = room.wall_thickness_m, room.wall_height_m
+        walls = [
+            ((ox - t / 2, oy + sy / 2), (t, sy + 2 * t)),
+            ((ox + sx + t / 2, oy + sy / 2), (t, sy + 2 * t)),
+            ((ox + sx / 2, oy - t / 2), (sx, t)),
+            ((ox + sx / 2, oy + sy + t / 2), (sx, t)),
+        ]
+        wall_rgb = _rgb8(room.wall_color_rgb)
+        rec.log("world/room/walls", rr.Boxes3D(
+            centers=[[cx, cy, h / 2] for (cx, cy), _ in walls],
+            half_sizes=[[lx / 2, ly / 2, h / 2] for _, (lx, ly) in walls],
+            colors=[wall_rgb] * 4, fill_mode=_SOLID), static=True)  # fmt: skip
+        if room.boxes:
+            rec.log("world/room/furniture", rr.Boxes3D(
+                centers=[[*b.center_m, b.size_m[2] / 2] for b in room.boxes],
+                half_sizes=[[s / 2 for s in b.size_m] for b in room.boxes],
+                rotation_axis_angles=[rr.RotationAxisAngle(axis=(0, 0, 1), radians=b.yaw_rad)
+                                      for b in room.boxes],
+                colors=[_rgb8(b.color_rgb) for b in room.boxes],
+                labels=[b.name for b in room.boxes], fill_mode=_SOLID), static=True)  # fmt: skip
         for name, color in COLORS.items():
-            if name == "truth":
-                continue
-            rec.log(f"errors/{name}", rr.SeriesLines(colors=[color], names=[LABELS[name]]),
-                    static=True)  # fmt: skip
-        rec.log("link/delay_ms", rr.SeriesLines(names=["feedback age"]), static=True)
+            if name != "truth":
+                rec.log(f"errors/{name}", rr.SeriesLines(colors=[color], names=[LABELS[name]]),
+                        static=True)  # fmt: skip
+        for entity, label, color in (
+            ("delays/uplink", "uplink (realised, from cmd_seq echoes)", (230, 130, 60)),
+            ("delays/downlink", "downlink (pose lag)", (60, 130, 240)),
+            ("delays/feedback_age", "feedback age (newest pose)", (160, 160, 160)),
+            ("loss/downlink", "downlink loss (pose seq gaps)", (230, 70, 60)),
+            ("nis/asekf", "AS-EKF NIS", COLORS["asekf"]),
+        ):
+            rec.log(entity, rr.SeriesLines(colors=[color], names=[label]), static=True)
         rec.log("legend", rr.TextDocument(LEGEND, media_type=rr.MediaType.MARKDOWN), static=True)
+
+    # -- what the control loop calls -------------------------------------------------
 
     def frame(
         self,
         t_s: float,
         poses: dict[str, np.ndarray],
-        errors_mm: dict[str, float],
-        feedback_age_s: float,
+        cov_xy: np.ndarray | None = None,
+        people_xy: np.ndarray | None = None,
     ) -> None:
-        """Log one display frame at run time ``t_s`` (s).
+        """Queue one display frame at run time ``t_s`` (s): ``poses`` (3,) by name
+        (keys of :data:`COLORS`), the AS-EKF's position covariance (2, 2) and the
+        people's positions (k, 2). It is logged in pieces by :meth:`pump`."""
+        poses = {n: np.array(v, dtype=float) for n, v in poses.items() if np.all(np.isfinite(v))}
+        for n, v in poses.items():
+            self._paths.setdefault(n, []).append((float(v[0]), float(v[1])))
+        pieces = self._pieces
+        pieces.clear()  # a frame not yet logged is superseded, not queued behind
+        pieces.append(lambda: self._log_robots(t_s, poses))
+        pieces.append(lambda: self._log_headings(t_s, poses))
+        if cov_xy is not None and "asekf" in poses:
+            pieces.append(lambda: self._log_ellipse(t_s, poses["asekf"], cov_xy))
+        if people_xy is not None and len(people_xy):
+            pieces.append(lambda: self._log_people(t_s, people_xy))
+        if self._paths:
+            names = list(self._paths)
+            name = names[self._frames % len(names)]
+            pieces.append(lambda: self._log_path(t_s, name))
+        if t_s - self._last_plot_t >= PLOT_PERIOD_S:
+            self._last_plot_t = t_s
+            pieces.append(lambda: self._flush_series(t_s))
+        self._frames += 1
 
-        ``poses``: (3,) pose per name of :data:`COLORS` that is known;
-        ``errors_mm``: position error per estimator (when truth is known).
-        Poses are logged at once; the plots are buffered and sent as columns
-        every :data:`PATH_PERIOD_S`, and one path is re-logged per frame in
-        turn, so that no frame costs more than a few ``rr.log`` calls.
-        """
+    def pump(self) -> bool:
+        """Log the next piece of the current frame, if any; whether one was logged."""
+        if not self._pieces:
+            return False
+        self._pieces.popleft()()
+        return True
+
+    def scalar(self, entity: str, t_s: float, value: float) -> None:
+        """Buffer one point of a plot (sent with the next columns)."""
+        if math.isfinite(value):
+            self._series.setdefault(entity, []).append((t_s, value))
+
+    def image(self, entity: str, t_s: float, rgb: bytes, width: int, height: int) -> None:
+        """Log an RGB image (``height`` rows of ``width`` pixels) at once."""
+        self._rec.set_time("time", duration=t_s)
+        arr = np.frombuffer(rgb, dtype=np.uint8).reshape(height, width, 3)
+        self._rec.log(entity, rr.Image(arr))
+
+    def status(self, t_s: float, text: str) -> None:
+        """Show the link status (markdown); logged only when it changes."""
+        if text != self._status:
+            self._status = text
+            self._rec.set_time("time", duration=t_s)
+            self._rec.log("status", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
+
+    def event(self, t_s: float, text: str, level: str = "WARN") -> None:
+        """Log a link or robot event."""
+        self._rec.set_time("time", duration=t_s)
+        self._rec.log("events", rr.TextLog(text, level=level))
+
+    # -- the pieces -----------------------------------------------------------------
+
+    def _log_robots(self, t_s: float, poses: dict[str, np.ndarray]) -> None:
         rec = self._rec
         rec.set_time("time", duration=t_s)
-        names = [n for n in COLORS if n in poses]
-        for n in names:
-            x, y, yaw = (float(v) for v in poses[n])
-            self._paths[n].append((x, y))
+        for n, (x, y, yaw) in poses.items():
             rec.log(
                 f"world/robots/{n}",
                 rr.Boxes3D(
                     centers=[[x, y, self._half[2]]],
                     half_sizes=[self._half],
                     rotation_axis_angles=[rr.RotationAxisAngle(axis=(0, 0, 1), radians=yaw)],
-                    colors=[COLORS[n]],
-                    labels=[LABELS[n]],
-                    show_labels=n == "asekf",
+                    colors=[COLORS.get(n, (200, 200, 200))],
+                    labels=[LABELS.get(n, n)],
+                    show_labels=n in ("asekf", "landing"),
                     fill_mode=_SOLID if n == "asekf" else _WIRE,
                 ),
             )
+
+    def _log_headings(self, t_s: float, poses: dict[str, np.ndarray]) -> None:
+        names = list(poses)
         heads = np.array([[math.cos(poses[n][2]), math.sin(poses[n][2]), 0.0] for n in names])
         origins = np.array([[poses[n][0], poses[n][1], 0.12] for n in names])
-        rec.log("world/headings", rr.Arrows3D(origins=origins, vectors=0.4 * heads,
-                colors=[COLORS[n] for n in names]))  # fmt: skip
-        for n, e in errors_mm.items():
-            if math.isfinite(e):
-                self._series.setdefault(f"errors/{n}", []).append((t_s, e))
-        if math.isfinite(feedback_age_s):
-            self._series.setdefault("link/delay_ms", []).append((t_s, feedback_age_s * 1e3))
-        path_names = list(self._paths)
-        self._log_path(path_names[self._frames % len(path_names)])
-        self._frames += 1
-        if t_s - self._last_flush_t >= PATH_PERIOD_S:
-            self._last_flush_t = t_s
-            self._flush_series()
+        self._rec.set_time("time", duration=t_s)
+        self._rec.log("world/headings", rr.Arrows3D(origins=origins, vectors=0.4 * heads,
+                      colors=[COLORS.get(n, (200, 200, 200)) for n in names]))  # fmt: skip
 
-    def _flush_series(self) -> None:
+    def _log_ellipse(self, t_s: float, pose: np.ndarray, cov_xy: np.ndarray) -> None:
+        vals, vecs = np.linalg.eigh(0.5 * (cov_xy + cov_xy.T))
+        radii = ELLIPSE_SIGMA * np.sqrt(np.clip(vals, 0.0, None))
+        unit = np.stack([np.cos(_ELLIPSE_T), np.sin(_ELLIPSE_T)])
+        pts = (vecs @ (radii[:, None] * unit)).T + pose[:2]
+        strip = np.column_stack([pts, np.full(len(pts), 0.02)])
+        self._rec.set_time("time", duration=t_s)
+        self._rec.log("world/covariance", rr.LineStrips3D([strip], colors=[COLORS["asekf"]],
+                      radii=[0.004]))  # fmt: skip
+
+    def _log_people(self, t_s: float, people_xy: np.ndarray) -> None:
+        pts = np.column_stack([people_xy, np.full(len(people_xy), 0.9)])
+        self._rec.set_time("time", duration=t_s)
+        self._rec.log("world/people", rr.Points3D(pts, radii=[0.2], colors=[(200, 60, 160)]))
+
+    def _flush_series(self, t_s: float) -> None:
         for entity, rows in self._series.items():
             if rows:
                 arr = np.asarray(rows)
@@ -188,17 +330,28 @@ class Display:
                 )
                 rows.clear()
 
-    def _log_path(self, n: str) -> None:
+    def _log_path(self, t_s: float, n: str) -> None:
         pts = self._paths[n]
         if len(pts) >= 2:
             strip = np.column_stack([np.asarray(pts), np.full(len(pts), 0.01)])
-            self._rec.log(f"world/paths/{n}", rr.LineStrips3D([strip], colors=[COLORS[n]],
-                          radii=[0.006]))  # fmt: skip
+            self._rec.set_time("time", duration=t_s)
+            self._rec.log(f"world/paths/{n}", rr.LineStrips3D([strip],
+                          colors=[COLORS.get(n, (200, 200, 200))], radii=[0.006]))  # fmt: skip
 
-    def close(self) -> None:
-        """Log the final paths and plots and finish the file (writes its footer)."""
+    def close(self, t_s: float) -> None:
+        """Log what is pending, the final paths and plots, and finish the file."""
+        while self.pump():
+            pass
         for n in self._paths:
-            self._log_path(n)
-        self._flush_series()
+            self._log_path(t_s, n)
+        self._flush_series(t_s)
         self._rec.flush()
         self._rec.disconnect()
+
+
+def _rgb8(rgb: tuple[float, ...]) -> tuple[int, int, int]:
+    r, g, b = (round(255 * c) for c in rgb)
+    return r, g, b
+
+
+__all__ = ["COLORS", "LABELS", "Display", "blueprint"]

@@ -6,8 +6,6 @@ import math
 
 import numpy as np
 
-from estimator.motion import wrap_angle
-
 
 def interpolate_truth(t_ns: np.ndarray, truth_t_ns: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Truth (k, 3) at times ``t_ns``, linear in x, y and in unwrapped yaw.
@@ -27,19 +25,22 @@ def interpolate_truth(t_ns: np.ndarray, truth_t_ns: np.ndarray, truth: np.ndarra
 
 
 def pose_errors(est: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    """RMSE, mean and max position error (mm) and heading RMSE (deg) of ``est``
+    """RMSE, mean and max position error (mm) and heading error (deg) of ``est``
     (k, 3) against ``truth`` (k, 3); rows with NaN are skipped."""
     ok = np.all(np.isfinite(est), axis=1) & np.all(np.isfinite(truth), axis=1)
     if not np.any(ok):
         nan = math.nan
-        return {"rmse_mm": nan, "mean_mm": nan, "max_mm": nan, "heading_rmse_deg": nan, "n": 0}
+        return {"rmse_mm": nan, "mean_mm": nan, "max_mm": nan, "heading_rmse_deg": nan,
+                "heading_mean_deg": nan, "heading_max_deg": nan, "n": 0}  # fmt: skip
     d = np.hypot(est[ok, 0] - truth[ok, 0], est[ok, 1] - truth[ok, 1]) * 1e3
-    dyaw = np.array([wrap_angle(a) for a in est[ok, 2] - truth[ok, 2]])
+    dyaw = np.abs(np.remainder(est[ok, 2] - truth[ok, 2] + math.pi, 2 * math.pi) - math.pi)
     return {
         "rmse_mm": float(np.sqrt(np.mean(d**2))),
         "mean_mm": float(np.mean(d)),
         "max_mm": float(np.max(d)),
         "heading_rmse_deg": float(np.degrees(np.sqrt(np.mean(dyaw**2)))),
+        "heading_mean_deg": float(np.degrees(np.mean(dyaw))),
+        "heading_max_deg": float(np.degrees(np.max(dyaw))),
         "n": int(ok.sum()),
     }
 

@@ -1,4 +1,4 @@
-"""Command sources: what the operator sends, one command per tick.
+"""Planned paths: the scripted command sequences, one command per tick.
 
 The scripted raster scan of the paper is planned as trapezoidal velocity
 profiles inside the robot's acceleration limits (at :data:`ACCEL_MARGIN` of
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
@@ -20,18 +19,6 @@ from tp_common.config import RasterConfig, RobotConfig
 ACCEL_MARGIN = 0.8
 #: Rest between the segments of a path (s).
 PAUSE_S = 0.2
-
-
-class CommandSource(Protocol):
-    """Yields the velocity command of each tick."""
-
-    def command(self, tick: int) -> tuple[float, float]:
-        """The command (linear m/s, angular rad/s) for ``tick`` (0-based)."""
-        ...
-
-    def done(self, tick: int) -> bool:
-        """Whether the source has nothing more to send at ``tick``."""
-        ...
 
 
 def trapezoid(distance: float, v_max: float, a_max: float, dt_s: float) -> np.ndarray:

@@ -133,11 +133,14 @@ class Renderer:
 
 
 def _serve(conn: Connection) -> None:
-    """The child process: render and publish each request received on ``conn``.
+    """The child process: render each request received on ``conn``.
 
-    The first message is the :class:`RunConfig`; then come :class:`FrameRequest`
-    objects, each answered with ``("frame", step)`` once published, and ``None``
-    to stop.
+    The first message is ``(cfg, publish)``: the :class:`RunConfig`, and whether
+    frames are published on the camera topic (the remote's camera) or sent back
+    (the operator's views of the known room). Then come requests, each a
+    :class:`FrameRequest` or a list of them rendered together, answered with
+    ``("frame", step, images)`` once done (``images`` empty when published), and
+    ``None`` to stop.
     """
     # A Ctrl-C in a terminal reaches the whole process group; the parent decides
     # when the camera stops.
@@ -151,43 +154,63 @@ def _serve(conn: Connection) -> None:
     except (AttributeError, OSError):  # not Linux
         os.nice(RENDERER_NICE)
     try:
-        cfg: RunConfig = conn.recv()
+        cfg, publish = conn.recv()
     except EOFError:
         return
     keys = Keys(cfg.zenoh.namespace, cfg.zenoh.robot_id)
     with ExitStack() as stack:
         renderer = Renderer(cfg.remote)
         stack.callback(renderer.close)
-        session = open_session(cfg.zenoh, "remote")
-        stack.callback(session.close)
-        pub = session.declare_publisher(keys.out(REMOTE, "camera"))
+        pub = None
+        if publish:
+            session = open_session(cfg.zenoh, "remote")
+            stack.callback(session.close)
+            pub = session.declare_publisher(keys.out(REMOTE, "camera"))
         w, h = renderer.width, renderer.height
         conn.send(("ready",))
         while True:
             try:
-                req = conn.recv()
+                msg = conn.recv()
             except EOFError:  # the parent is gone
                 return
-            if req is None:
+            if msg is None:
                 return
-            data = renderer.render(req)
-            # seq is the step: increasing, and the same frame never goes out twice.
-            pub.put(encode_camera(CameraFrame(req.step, req.stamp_ns, req.step, w, h, data)))
-            conn.send(("frame", req.step))
+            reqs: list[FrameRequest] = msg if isinstance(msg, list) else [msg]
+            images = [renderer.render(req) for req in reqs]
+            if pub is not None:
+                for req, data in zip(reqs, images, strict=True):
+                    # seq is the step: increasing, and the same frame never goes out twice.
+                    frame = CameraFrame(req.step, req.stamp_ns, req.step, w, h, data)
+                    pub.put(encode_camera(frame))
+                images = []
+            conn.send(("frame", reqs[0].step, images))
+
+
+@dataclass(frozen=True)
+class RenderReply:
+    """A finished request: the ``step`` of its (first) frame and, when the
+    worker sends frames back, the RGB bytes of each frame asked for."""
+
+    step: int
+    images: list[bytes]
 
 
 class CameraWorker:
-    """Renders and publishes camera frames in a child process; never blocks the caller.
+    """Renders camera frames in a child process; never blocks the caller.
 
-    The child has its own Zenoh session and publishes the frames on
-    ``<ns>/<robot>/remote/out/camera`` itself, so not even the 57 kB payload of a
-    frame passes through the control loop's process.
+    The remote's camera (``publish=True``): the child has its own Zenoh session
+    and publishes the frames on ``<ns>/<robot>/remote/out/camera`` itself, so not
+    even the 57 kB payload of a frame passes through the control loop's process.
+    The operator's views (``publish=False``): the frames come back in
+    :meth:`poll`'s reply.
 
     Parameters
     ----------
     cfg : RunConfig
         The run: camera settings and the room (the child builds its own copy of
         it), and the Zenoh settings to publish with.
+    publish : bool
+        Publish the frames (True) or send them back (False).
 
     Attributes
     ----------
@@ -198,7 +221,7 @@ class CameraWorker:
     #: How long :meth:`close` waits for the child to end before killing it (s).
     STOP_TIMEOUT_S = 5.0
 
-    def __init__(self, cfg: RunConfig) -> None:
+    def __init__(self, cfg: RunConfig, *, publish: bool = True) -> None:
         # A fresh interpreter (``python -m remote_site.camera``), not a fork: nothing
         # is inherited from a parent that has pybullet clients and Zenoh's threads,
         # and unlike multiprocessing's "spawn" it does not re-import the parent's
@@ -211,7 +234,7 @@ class CameraWorker:
         )
         theirs.close()
         self._conn = Connection(mine.detach())
-        self._conn.send(cfg)
+        self._conn.send((cfg, publish))
         # One poll object for the whole run: Connection.poll builds a selector at
         # every call, which costs more than the rest of a step's camera work.
         self._poller = select.poll()
@@ -231,8 +254,8 @@ class CameraWorker:
         self._alive = False
         log.warning("camera: the renderer process ended; no more frames")
 
-    def poll(self, wait_s: float = 0.0) -> int | None:
-        """The step of a frame published since the last call, if any within ``wait_s`` (s)."""
+    def poll(self, wait_s: float = 0.0) -> RenderReply | None:
+        """The request finished since the last call, if any within ``wait_s`` (s)."""
         if not (self._alive and self._busy and self._poller.poll(wait_s * 1e3)):
             return None
         try:
@@ -245,10 +268,11 @@ class CameraWorker:
             self._started = True
             return None
         self.frames += 1
-        return int(msg[1])
+        return RenderReply(int(msg[1]), list(msg[2]))
 
-    def request(self, req: FrameRequest) -> bool:
-        """Ask for a frame; skip it (and count it) if the renderer is busy or not up yet."""
+    def request(self, req: FrameRequest | list[FrameRequest]) -> bool:
+        """Ask for a frame (or several, rendered together); skip it (and count it)
+        if the renderer is busy or not up yet."""
         if not self.ready:
             self.skipped += 1
             return False
@@ -286,4 +310,4 @@ if __name__ == "__main__":
     _serve(Connection(int(sys.argv[1])))
 
 
-__all__ = ["CameraWorker", "FrameRequest", "Renderer"]
+__all__ = ["CameraWorker", "FrameRequest", "RenderReply", "Renderer"]

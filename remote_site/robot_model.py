@@ -62,6 +62,8 @@ MAST_SIDE_M = 0.05
 #: load onto the rear caster so the robot rests deterministically on it.
 MAST_X_M = -0.05
 HEAD_SIZE_M = (0.06, 0.34, 0.24)
+#: The camera sits this far below the top of the head, at its front face (m).
+CAMERA_BELOW_HEAD_TOP_M = 0.03
 
 
 @dataclass(frozen=True)
@@ -138,6 +140,39 @@ def rest_pitch_rad(robot: RobotConfig) -> float:
     for _ in range(4):  # Newton, from the small-angle answer
         b -= (cx * math.sin(b) + cz * math.cos(b) - target) / (cx * math.cos(b) - cz * math.sin(b))
     return b
+
+
+def camera_offset_m(robot: RobotConfig) -> tuple[float, float, float]:
+    """Where the head camera's frame sits in the base frame (m): the sum of the
+    mast, head and camera joints of :func:`robot_urdf`."""
+    head_x = HEAD_SIZE_M[0]
+    head_top = robot.height_m - robot.wheel_radius_m
+    return (MAST_X_M + head_x / 2.0, 0.0, head_top - CAMERA_BELOW_HEAD_TOP_M)
+
+
+def camera_pose(
+    robot: RobotConfig, x: float, y: float, yaw: float
+) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+    """The head camera's world pose when the robot rests at ``(x, y, yaw)`` (m, m, rad).
+
+    The same frame as the simulation's camera link (x along the optical axis, z up)
+    for a robot at rest on a flat floor, computed from the nominal geometry alone:
+    the operator renders its predicted view with it.
+
+    Returns
+    -------
+    tuple
+        Position (m) and orientation quaternion ``(x, y, z, w)``.
+    """
+    ox, _, oz = camera_offset_m(robot)
+    b = rest_pitch_rad(robot)
+    # Base frame: at the axle height, pitched by b about its y axis, then yawed.
+    fx = ox * math.cos(b) + oz * math.sin(b)
+    fz = -ox * math.sin(b) + oz * math.cos(b)
+    position = (x + fx * math.cos(yaw), y + fx * math.sin(yaw), robot.wheel_radius_m + fz)
+    cy, sy = math.cos(yaw / 2.0), math.sin(yaw / 2.0)
+    cp, sp = math.cos(b / 2.0), math.sin(b / 2.0)
+    return position, (-sy * sp, cy * sp, sy * cp, cy * cp)
 
 
 def _f(value: float) -> str:
@@ -305,7 +340,13 @@ def robot_urdf(
         _joint("head_joint", "fixed", "mast", "head", _xyz(0, 0, mast_len)),
         _box_link(CAMERA_LINK, CAMERA_MASS_KG, (0.02, 0.04, 0.02), "0 0 0", collide=False),
         # The camera looks along its +x, out of the top front of the head.
-        _joint("camera_joint", "fixed", "head", CAMERA_LINK, _xyz(head_x / 2, 0, head_z - 0.03)),
+        _joint(
+            "camera_joint",
+            "fixed",
+            "head",
+            CAMERA_LINK,
+            _xyz(head_x / 2, 0, head_z - CAMERA_BELOW_HEAD_TOP_M),
+        ),
         "</robot>\n",
     ]
     return "".join(parts)
@@ -322,6 +363,8 @@ __all__ = [
     "RIGHT_WHEEL_LINK",
     "WheelGeometry",
     "actual_geometry",
+    "camera_offset_m",
+    "camera_pose",
     "rest_pitch_rad",
     "robot_urdf",
 ]

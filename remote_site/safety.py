@@ -59,6 +59,33 @@ def _toward(current: float, target: float, max_delta: float) -> float:
     return current + max(-max_delta, min(max_delta, target - current))
 
 
+class DriveLimiter:
+    """The robot driver's speed and acceleration limits, one step at a time.
+
+    The one model of what the wheels do with a target speed: the command gate
+    drives the robot through it, and the operator predicts with it what the
+    robot applies.
+
+    Parameters
+    ----------
+    robot : limits of the robot.
+    """
+
+    def __init__(self, robot: RobotConfig) -> None:
+        self._robot = robot
+        self.linear = 0.0
+        self.angular = 0.0
+
+    def step(self, target_linear: float, target_angular: float, dt_s: float) -> tuple[float, float]:
+        """Body speeds (m/s, rad/s) of the step of ``dt_s`` (s) toward the target speeds."""
+        r = self._robot
+        v = max(-r.max_linear_mps, min(r.max_linear_mps, target_linear))
+        w = max(-r.max_angular_radps, min(r.max_angular_radps, target_angular))
+        self.linear = _toward(self.linear, v, r.max_linear_accel_mps2 * dt_s)
+        self.angular = _toward(self.angular, w, r.max_angular_accel_radps2 * dt_s)
+        return self.linear, self.angular
+
+
 class CommandGate:
     """Turns received commands into safe motor commands, one step at a time.
 
@@ -78,7 +105,6 @@ class CommandGate:
         bad: BadMessages,
         max_command_age_s: float = 0.0,
     ) -> None:
-        self._robot = robot
         self._timeout_s = watchdog_timeout_s
         self._max_age_ns = int(max_command_age_s * 1e9)
         self._estop = False
@@ -88,8 +114,7 @@ class CommandGate:
         self._target: CmdVel | None = None
         self._last_rx_s = -math.inf
         self._last_seq: dict[str, int] = {}
-        self._linear = 0.0
-        self._angular = 0.0
+        self._limiter = DriveLimiter(robot)
         self._applied_seq = -1
         self.watchdog_trips = 0
         self._tripped = True  # nothing received yet: stay still
@@ -137,7 +162,6 @@ class CommandGate:
 
     def output(self, now_s: float, dt_s: float) -> MotorCommand:
         """The motor command for the step starting at monotonic ``now_s``."""
-        r = self._robot
         with self._lock:
             target = self._target
             fresh = now_s - self._last_rx_s <= self._timeout_s
@@ -148,8 +172,7 @@ class CommandGate:
             if self._tripped:
                 log.info("commands received: driving")
             self._tripped = False
-            want_v = max(-r.max_linear_mps, min(r.max_linear_mps, target.linear))
-            want_w = max(-r.max_angular_radps, min(r.max_angular_radps, target.angular))
+            want_v, want_w = target.linear, target.angular
             self._applied_seq = target.seq
         else:
             if not self._tripped:
@@ -157,9 +180,8 @@ class CommandGate:
                 log.warning("watchdog: no valid command for %.3f s: braking", self._timeout_s)
             self._tripped = True
             want_v = want_w = 0.0
-        self._linear = _toward(self._linear, want_v, r.max_linear_accel_mps2 * dt_s)
-        self._angular = _toward(self._angular, want_w, r.max_angular_accel_radps2 * dt_s)
-        return MotorCommand(self._linear, self._angular, self._applied_seq)
+        v, w = self._limiter.step(want_v, want_w, dt_s)
+        return MotorCommand(v, w, self._applied_seq)
 
     @property
     def stopped_by_watchdog(self) -> bool:

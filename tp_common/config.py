@@ -347,21 +347,62 @@ class RasterConfig:
 
 
 @dataclass(frozen=True)
+class WaypointsConfig:
+    """A waypoint path from a file, followed closed-loop on the estimate."""
+
+    file: str
+    linear_mps: float
+    angular_radps: float
+    tolerance_m: float
+    heading_gain_per_s: float
+
+    def validate(self) -> None:
+        _positive(self, "linear_mps", "angular_radps", "tolerance_m", "heading_gain_per_s")
+
+
+@dataclass(frozen=True)
+class KeyboardConfig:
+    """Keyboard teleoperation in a terminal."""
+
+    linear_mps: float
+    angular_radps: float
+    key_timeout_s: float
+
+    def validate(self) -> None:
+        _positive(self, "linear_mps", "angular_radps")
+        _non_negative(self, "key_timeout_s")
+
+
+#: The command sources the operator can drive with.
+COMMAND_SOURCES = ("raster", "waypoints", "keyboard")
+
+
+@dataclass(frozen=True)
 class OperatorConfig:
-    """The operator site: command rate, display, outputs."""
+    """The operator site: command rate, command source, display, faults, outputs."""
 
     rate_hz: float
     display_rate_hz: float
+    view_rate_hz: float
+    view_error_rate_hz: float
     out_dir: str
     wait_for_robot_s: float
     settle_s: float
+    feedback_timeout_s: float
+    source: str
     raster: RasterConfig
+    waypoints: WaypointsConfig
+    keyboard: KeyboardConfig
 
     def validate(self) -> None:
-        _positive(self, "rate_hz", "display_rate_hz", "wait_for_robot_s")
-        _non_negative(self, "settle_s")
+        _positive(self, "rate_hz", "display_rate_hz", "wait_for_robot_s", "feedback_timeout_s")
+        _non_negative(self, "settle_s", "view_rate_hz", "view_error_rate_hz")
         if not self.out_dir:
             raise _FieldError("out_dir", "must not be empty")
+        if self.source not in COMMAND_SOURCES:
+            raise _FieldError("source", f"must be one of {', '.join(COMMAND_SOURCES)}")
+        if self.source == "waypoints" and not self.waypoints.file:
+            raise _FieldError("source", "waypoints needs [operator.waypoints] file")
 
     @property
     def dt_s(self) -> float:

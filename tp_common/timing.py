@@ -35,16 +35,13 @@ class RateLoop:
         self._last = time.monotonic()
 
     def skip(self, periods: int) -> None:
-        """Give up ``periods`` periods the caller could not keep up with (it has
-        accounted for them itself): the next deadline moves on by that much."""
-        self._next += periods * self.period_s
+        """Count ``periods`` the caller could not keep up with (and accounted for
+        itself, on its own deadlines)."""
         self.skipped += periods
 
-    def wait(self) -> None:
-        """Sleep until the next deadline and record the period just ended."""
-        sleep = self._next - time.monotonic()
-        if sleep > 0:
-            time.sleep(sleep)
+    def record(self) -> float:
+        """Record the period just ended without sleeping (for a caller that paces
+        itself, e.g. on its own absolute deadlines); returns ``time.monotonic()``."""
         now = time.monotonic()
         period = now - self._last
         self._last = now
@@ -54,6 +51,14 @@ class RateLoop:
             self.deadline_misses += 1
         if period > self.max_period_s:
             self.max_period_s = period
+        return now
+
+    def wait(self) -> None:
+        """Sleep until the next deadline and record the period just ended."""
+        sleep = self._next - time.monotonic()
+        if sleep > 0:
+            time.sleep(sleep)
+        now = self.record()
         self._next += self.period_s
         if now - self._next > self.RESYNC_PERIODS * self.period_s:
             self._next = now + self.period_s

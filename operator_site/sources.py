@@ -1,0 +1,360 @@
+"""Command sources behind one interface: what the operator sends, tick by tick.
+
+* :class:`PathSource`: a planned command sequence, the paper's raster scan
+  (:func:`operator_site.paths.raster_path`);
+* :class:`WaypointSource`: waypoints from a CSV file, followed closed-loop on
+  the estimate (the pose where the command sent now will take effect);
+* :class:`KeyboardSource`: teleoperation in a terminal with the keys of ROS's
+  ``teleop_twist_keyboard`` (works over SSH: it reads the terminal, not a
+  window system).
+
+A source is asked for a command only while the robot is there to obey it: when
+the robot is gone the operator sends zeros and does not ask, so a scripted path
+pauses where it was instead of running on without the robot.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+import select
+import sys
+import termios
+import threading
+import time
+import tty
+from pathlib import Path
+from typing import Protocol, TextIO
+
+import numpy as np
+
+from estimator import motion
+from operator_site.paths import PlannedPath, raster_path
+from tp_common.config import ConfigError, OperatorConfig, RobotConfig
+
+log = logging.getLogger("tp-operator")
+
+
+class CommandSource(Protocol):
+    """Yields the velocity command of each tick the robot is there for."""
+
+    #: Short name for logs and metrics.
+    name: str
+
+    def next(self, pose: np.ndarray) -> tuple[float, float]:
+        """The command (linear m/s, angular rad/s) of the next tick; ``pose`` (3,)
+        is where the robot is estimated to be when this command takes effect."""
+        ...
+
+    @property
+    def done(self) -> bool:
+        """Whether the source has nothing more to send."""
+        ...
+
+    def close(self) -> None:
+        """Release what the source holds (a terminal's mode)."""
+        ...
+
+
+class PathSource:
+    """A planned path, one command per tick; pausing does not skip any of it."""
+
+    def __init__(self, path: PlannedPath, name: str = "raster") -> None:
+        self.name = name
+        self._path = path
+        self._i = 0
+
+    @property
+    def ticks(self) -> int:
+        """Length of the path (ticks)."""
+        return self._path.ticks
+
+    def next(self, pose: np.ndarray) -> tuple[float, float]:
+        u = self._path.command(self._i)
+        self._i += 1
+        return u
+
+    @property
+    def done(self) -> bool:
+        return self._path.done(self._i)
+
+    def close(self) -> None:
+        pass
+
+
+def read_waypoints(path: Path) -> np.ndarray:
+    """Waypoints (k, 2) from a CSV file with columns ``x``, ``y`` (m).
+
+    Raises
+    ------
+    ConfigError
+        Naming the file and the row and column of the first bad value.
+    """
+    key = "operator.waypoints.file"
+    try:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            cols = reader.fieldnames or []
+            for c in ("x", "y"):
+                if c not in cols:
+                    raise ConfigError(key, str(path), f"no column {c!r} (columns: x, y)")
+            rows = []
+            for i, row in enumerate(reader, start=2):
+                pt = []
+                for c in ("x", "y"):
+                    try:
+                        v = float(row[c])
+                    except (TypeError, ValueError):
+                        raise ConfigError(key, str(path), f"row {i}, column {c}: "
+                                          f"{row[c]!r} is not a number") from None  # fmt: skip
+                    if not math.isfinite(v):
+                        raise ConfigError(key, str(path), f"row {i}, column {c}: not finite")
+                    pt.append(v)
+                rows.append(pt)
+    except OSError as exc:
+        raise ConfigError(key, str(path), exc.strerror or "cannot be read") from None
+    if not rows:
+        raise ConfigError(key, str(path), "no waypoints")
+    return np.array(rows)
+
+
+class WaypointSource:
+    """Drives through waypoints in order: turn toward the next one, go forward
+    as the heading allows, slow down into the last one.
+
+    Parameters
+    ----------
+    waypoints : (k, 2) points (m).
+    linear_mps, angular_radps : speed limits of the path.
+    tolerance_m : a waypoint this close is reached.
+    heading_gain_per_s : turn rate per radian of heading error.
+    accel_mps2 : the deceleration planned into the last waypoint.
+    """
+
+    name = "waypoints"
+
+    def __init__(
+        self,
+        waypoints: np.ndarray,
+        linear_mps: float,
+        angular_radps: float,
+        tolerance_m: float,
+        heading_gain_per_s: float,
+        accel_mps2: float,
+    ) -> None:
+        self.waypoints = np.asarray(waypoints, dtype=float)
+        self._v = linear_mps
+        self._w = angular_radps
+        self._tol = tolerance_m
+        self._k = heading_gain_per_s
+        self._a = accel_mps2
+        self.index = 0
+
+    def next(self, pose: np.ndarray) -> tuple[float, float]:
+        while self.index < len(self.waypoints):
+            dx, dy = self.waypoints[self.index] - pose[:2]
+            dist = math.hypot(dx, dy)
+            if dist > self._tol:
+                break
+            log.info("waypoint %d of %d reached", self.index + 1, len(self.waypoints))
+            self.index += 1
+        else:
+            return 0.0, 0.0
+        err = motion.wrap_angle(math.atan2(dy, dx) - float(pose[2]))
+        w = max(-self._w, min(self._w, self._k * err))
+        v = self._v * max(0.0, math.cos(err)) ** 2 if abs(err) < math.pi / 2 else 0.0
+        if self.index == len(self.waypoints) - 1:
+            v = min(v, math.sqrt(2.0 * self._a * max(0.0, dist - 0.5 * self._tol)))
+        return v, w
+
+    @property
+    def done(self) -> bool:
+        return self.index >= len(self.waypoints)
+
+    def close(self) -> None:
+        pass
+
+
+#: Motion keys of teleop_twist_keyboard: (linear, angular) directions.
+MOVE_KEYS: dict[str, tuple[int, int]] = {
+    "i": (1, 0),
+    "o": (1, -1),
+    "j": (0, 1),
+    "l": (0, -1),
+    "u": (1, 1),
+    ",": (-1, 0),
+    ".": (-1, 1),
+    "m": (-1, -1),
+}
+#: Speed keys: factors of (linear, angular) speed.
+SPEED_KEYS: dict[str, tuple[float, float]] = {
+    "q": (1.1, 1.1),
+    "z": (0.9, 0.9),
+    "w": (1.1, 1.0),
+    "x": (0.9, 1.0),
+    "e": (1.0, 1.1),
+    "c": (1.0, 0.9),
+}
+KEY_HELP = """\
+Driving the robot from the keyboard (teleop_twist_keyboard keys):
+   u    i    o
+   j    k    l
+   m    ,    .
+i/, forward/back, j/l turn, u/o/m/. both; k or space (any other key) stops.
+q/z: all speeds +/-10 %, w/x: linear only, e/c: angular only. Ctrl-C ends the run.
+"""
+
+
+class KeyboardSource:
+    """Teleoperation from a terminal: keys of ``teleop_twist_keyboard``.
+
+    A reader thread takes single key presses from the terminal (cbreak mode: no
+    echo, no line buffering, Ctrl-C still interrupts); the control loop asks
+    for the current command each tick. A key other than a motion or speed key
+    stops the robot. With ``key_timeout_s`` > 0 a motion key holds only that
+    long (keep it pressed: the terminal repeats it).
+
+    Parameters
+    ----------
+    linear_mps, angular_radps : speeds of the motion keys at start.
+    max_linear_mps, max_angular_radps : the robot's limits, which the speed
+        keys do not go beyond.
+    key_timeout_s : how long a motion key holds (0: until the next key).
+    terminal : the terminal to read (default: standard input, else ``/dev/tty``).
+
+    Raises
+    ------
+    ConfigError
+        When there is no terminal to read.
+    """
+
+    name = "keyboard"
+
+    def __init__(
+        self,
+        linear_mps: float,
+        angular_radps: float,
+        max_linear_mps: float,
+        max_angular_radps: float,
+        key_timeout_s: float = 0.0,
+        terminal: TextIO | None = None,
+    ) -> None:
+        self._tty = terminal if terminal is not None else _open_terminal()
+        self._fd = self._tty.fileno()
+        self._saved = termios.tcgetattr(self._fd)
+        tty.setcbreak(self._fd)
+        self.linear_mps = min(linear_mps, max_linear_mps)
+        self.angular_radps = min(angular_radps, max_angular_radps)
+        self._max = (max_linear_mps, max_angular_radps)
+        self._timeout = key_timeout_s
+        self._lock = threading.Lock()
+        self._dir = (0, 0)
+        self._pressed_at = -math.inf
+        self.keys = 0
+        self._closing = threading.Event()
+        self._out = sys.stderr
+        self._out.write(KEY_HELP)
+        self._status()
+        self._thread = threading.Thread(target=self._read, name="keyboard", daemon=True)
+        self._thread.start()
+
+    def _status(self) -> None:
+        v, w = self._dir
+        self._out.write(
+            f"\rspeeds: linear {self.linear_mps:.2f} m/s, angular {self.angular_radps:.2f} rad/s"
+            f"  command: ({v * self.linear_mps:+.2f} m/s, {w * self.angular_radps:+.2f} rad/s)  "
+        )
+        self._out.flush()
+
+    def press(self, key: str) -> None:
+        """Act on one key press."""
+        with self._lock:
+            self.keys += 1
+            if key in MOVE_KEYS:
+                self._dir = MOVE_KEYS[key]
+                self._pressed_at = time.monotonic()
+            elif key in SPEED_KEYS:
+                fv, fw = SPEED_KEYS[key]
+                self.linear_mps = min(self._max[0], self.linear_mps * fv)
+                self.angular_radps = min(self._max[1], self.angular_radps * fw)
+            else:
+                self._dir = (0, 0)
+        self._status()
+
+    def _read(self) -> None:
+        while not self._closing.is_set():
+            ready, _, _ = select.select([self._fd], [], [], 0.1)
+            if not ready:
+                continue
+            try:
+                data = os.read(self._fd, 64)
+            except OSError:
+                return
+            if not data:
+                return
+            for ch in data.decode(errors="replace"):
+                self.press(ch)
+
+    def next(self, pose: np.ndarray) -> tuple[float, float]:
+        with self._lock:
+            v, w = self._dir
+            if self._timeout > 0 and time.monotonic() - self._pressed_at > self._timeout:
+                v = w = 0
+            return v * self.linear_mps, w * self.angular_radps
+
+    @property
+    def done(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        if self._closing.is_set():
+            return
+        self._closing.set()
+        self._thread.join(1.0)
+        termios.tcsetattr(self._fd, termios.TCSADRAIN, self._saved)
+        self._out.write("\n")
+        self._out.flush()
+
+
+def _open_terminal() -> TextIO:
+    if sys.stdin.isatty():
+        return sys.stdin
+    try:
+        return open("/dev/tty")  # held for the run, closed with the process
+    except OSError:
+        raise ConfigError(
+            "operator.source", "keyboard", "needs a terminal (run tp-operator in one, or ssh -t)"
+        ) from None
+
+
+def make_source(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandSource:
+    """The command source ``[operator] source`` names."""
+    if op.source == "raster":
+        return PathSource(raster_path(op.raster, robot, dt_s))
+    if op.source == "waypoints":
+        wp = op.waypoints
+        return WaypointSource(
+            read_waypoints(Path(wp.file)),
+            min(wp.linear_mps, robot.max_linear_mps),
+            min(wp.angular_radps, robot.max_angular_radps),
+            wp.tolerance_m,
+            wp.heading_gain_per_s,
+            0.5 * robot.max_linear_accel_mps2,
+        )
+    kb = op.keyboard
+    return KeyboardSource(
+        kb.linear_mps, kb.angular_radps, robot.max_linear_mps, robot.max_angular_radps,
+        kb.key_timeout_s,
+    )  # fmt: skip
+
+
+__all__ = [
+    "CommandSource",
+    "KeyboardSource",
+    "PathSource",
+    "WaypointSource",
+    "make_source",
+    "read_waypoints",
+]
