@@ -107,6 +107,23 @@ class Estimator(Protocol):
         ...
 
 
+def nis3(y: np.ndarray, S: np.ndarray) -> float:
+    """``y^T S^-1 y`` for a (3,) innovation and its symmetric (3, 3) covariance,
+    in closed form (a sixth of ``np.linalg.solve``'s time at this size);
+    ``inf`` when ``S`` is singular."""
+    a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[0, 2])
+    d, e, f = float(S[1, 1]), float(S[1, 2]), float(S[2, 2])
+    # Cofactors of the symmetric matrix [[a b c] [b d e] [c e f]].
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A + b * B + c * C
+    if not det > 0.0:
+        return math.inf
+    y0, y1, y2 = float(y[0]), float(y[1]), float(y[2])
+    q = A * y0 * y0 + D * y1 * y1 + F * y2 * y2 + 2.0 * (B * y0 * y1 + C * y0 * y2 + E * y1 * y2)
+    return q / det
+
+
 class EstimatorBase:
     """Shared parts of the estimators: counters, admission, gating, batching.
 
@@ -135,9 +152,13 @@ class EstimatorBase:
         self, zs: np.ndarray, lags: Sequence[int], seqs: Sequence[int] | None = None
     ) -> int:
         zs = np.asarray(zs, dtype=float)
+        finite = (
+            np.isfinite(zs).all(axis=1) if zs.ndim == 2 and zs.shape[1] == 3
+            else np.zeros(len(zs), dtype=bool)
+        )  # fmt: skip
         keep: list[int] = []
         for i, lag in enumerate(lags):
-            if zs[i].shape != (3,) or not np.all(np.isfinite(zs[i])):
+            if not finite[i]:
                 self.stats.rejected_nonfinite += 1
                 continue
             if lag < 0 or (self.max_lag is not None and lag > self.max_lag):
@@ -166,7 +187,7 @@ class EstimatorBase:
     def _gate(self, y: np.ndarray, S: np.ndarray) -> bool:
         """Record the innovation ``y`` (3,) with covariance ``S`` (3, 3); whether it
         passes the Mahalanobis gate (always, when gating is off)."""
-        nis = float(y @ np.linalg.solve(S, y))
+        nis = nis3(y, S)
         self.stats.last_innovation = y
         self.stats.last_nis = nis
         if self.gate_chi2 <= 0.0 or nis <= self.gate_chi2:

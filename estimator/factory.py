@@ -34,15 +34,19 @@ def noise_matrices(cfg: EstimatorConfig, dt_s: float) -> tuple[np.ndarray, np.nd
     return P0, Q, R
 
 
-def resolve_horizon(cfg: EstimatorConfig, delay_cdf: Cdf | None, rate_hz: float) -> int:
+def resolve_horizon(
+    cfg: EstimatorConfig, delay_cdf: Cdf | None, rate_hz: float, jitter_s: float = 0.0
+) -> int:
     """The AS-EKF horizon N (ticks): as configured, or (``horizon_steps = 0``)
-    derived from the delay model's 99.9 % quantile with a margin."""
+    derived from the delay model's 99.9 % quantile with a margin, plus
+    ``jitter_s`` (s) of the receiver's own scheduling (a live loop on a busy
+    machine fuses some poses later than they arrive)."""
     if cfg.horizon_steps > 0:
         return cfg.horizon_steps
     if delay_cdf is None:
         raise ValueError("horizon_steps = 0 needs a delay model to derive the horizon from")
     q = horizon_from_cdf(delay_cdf, rate_hz, HORIZON_QUANTILE)
-    return math.ceil(q * HORIZON_MARGIN) + HORIZON_EXTRA_STEPS
+    return math.ceil(q * HORIZON_MARGIN) + HORIZON_EXTRA_STEPS + math.ceil(jitter_s * rate_hz)
 
 
 def make_estimators(
@@ -51,15 +55,17 @@ def make_estimators(
     dt_s: float,
     delay_cdf: Cdf | None = None,
     names: Sequence[str] | None = None,
+    jitter_s: float = 0.0,
 ) -> dict[str, Estimator]:
     """The estimators ``names`` (default: ``cfg.run``), all started at ``x0``.
 
     ``delay_cdf`` is the distribution of the feedback delay (s): it sets the
-    horizon when ``horizon_steps = 0`` and gives the pmf of ``asekf_pmf``.
+    horizon when ``horizon_steps = 0`` (with ``jitter_s``, see
+    :func:`resolve_horizon`) and gives the pmf of ``asekf_pmf``.
     """
     P0, Q, R = noise_matrices(cfg, dt_s)
     rate = 1.0 / dt_s
-    N = resolve_horizon(cfg, delay_cdf, rate)
+    N = resolve_horizon(cfg, delay_cdf, rate, jitter_s)
     gate = cfg.gate_chi2
     out: dict[str, Estimator] = {}
     for name in names if names is not None else cfg.run:

@@ -172,6 +172,7 @@ class Display:
         self._last_plot_t = -math.inf
         self._frames = 0
         self._status = ""
+        self._drawn: set[str] = set()
         self._log_static(room)
 
     def _log_static(self, room: RoomConfig) -> None:
@@ -232,7 +233,8 @@ class Display:
             self._paths.setdefault(n, []).append((float(v[0]), float(v[1])))
         pieces = self._pieces
         pieces.clear()  # a frame not yet logged is superseded, not queued behind
-        pieces.append(lambda: self._log_robots(t_s, poses))
+        for n, v in poses.items():
+            pieces.append(lambda n=n, v=v: self._log_robot(t_s, n, v))  # type: ignore[misc]
         pieces.append(lambda: self._log_headings(t_s, poses))
         if cov_xy is not None and "asekf" in poses:
             pieces.append(lambda: self._log_ellipse(t_s, poses["asekf"], cov_xy))
@@ -279,22 +281,32 @@ class Display:
 
     # -- the pieces -----------------------------------------------------------------
 
-    def _log_robots(self, t_s: float, poses: dict[str, np.ndarray]) -> None:
+    def _log_robot(self, t_s: float, n: str, pose: np.ndarray) -> None:
         rec = self._rec
-        rec.set_time("time", duration=t_s)
-        for n, (x, y, yaw) in poses.items():
+        if n not in self._drawn:
+            # What does not change is logged once, static; a frame updates only
+            # the pose (a quaternion: an axis-angle costs rerun twice the time).
+            self._drawn.add(n)
             rec.log(
                 f"world/robots/{n}",
-                rr.Boxes3D(
-                    centers=[[x, y, self._half[2]]],
+                rr.Boxes3D.from_fields(
                     half_sizes=[self._half],
-                    rotation_axis_angles=[rr.RotationAxisAngle(axis=(0, 0, 1), radians=yaw)],
                     colors=[COLORS.get(n, (200, 200, 200))],
                     labels=[LABELS.get(n, n)],
                     show_labels=n in ("asekf", "landing"),
                     fill_mode=_SOLID if n == "asekf" else _WIRE,
                 ),
+                static=True,
             )
+        x, y, yaw = (float(v) for v in pose)
+        rec.set_time("time", duration=t_s)
+        rec.log(
+            f"world/robots/{n}",
+            rr.Boxes3D.from_fields(
+                centers=[[x, y, self._half[2]]],
+                quaternions=[[0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]],
+            ),
+        )
 
     def _log_headings(self, t_s: float, poses: dict[str, np.ndarray]) -> None:
         names = list(poses)

@@ -77,6 +77,9 @@ LOSS_WINDOW_S = 1.0
 LOSS_LAG_S = 0.5
 #: Pose-to-estimate latencies kept for the percentiles.
 LATENCY_KEEP = 100_000
+#: Scheduling delay of this loop the estimators' horizon allows for (s): a pose
+#: fused this much later than it arrived is still used.
+LOOP_JITTER_S = 0.05
 #: How long to wait for the operator's renderer to come up (s).
 VIEWS_START_TIMEOUT_S = 30.0
 
@@ -308,6 +311,7 @@ class _Link:
         self.rate = rate_hz
         self.seq_ring = np.full(SEQ_RING, -1, dtype=np.int64)
         self.newest_seq = -1
+        self.first_seq = 0
         self.newest_stamp = 0
         self.downlink_s: list[float] = []
         self.uplink_s: list[float] = []
@@ -322,7 +326,7 @@ class _Link:
         """Fraction of poses missing in the loss window (NaN before it fills)."""
         hi = self.newest_seq - round(LOSS_LAG_S * self.rate)
         lo = hi - round(LOSS_WINDOW_S * self.rate) + 1
-        if lo < 0 or hi - lo + 1 > SEQ_RING:
+        if lo < self.first_seq or hi - lo + 1 > SEQ_RING:
             return math.nan
         got = np.count_nonzero((self.seq_ring >= lo) & (self.seq_ring <= hi))
         return 1.0 - got / (hi - lo + 1)
@@ -378,7 +382,9 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
                 return None
         first = inbox.drain()[-1][0]
         x0 = np.array([first.x, first.y, first.yaw])
-        estimators = make_estimators(cfg.estimator, x0, dt, cfg.channel.downlink.delay.build().cdf)
+        estimators = make_estimators(
+            cfg.estimator, x0, dt, cfg.channel.downlink.delay.build().cdf, jitter_s=LOOP_JITTER_S
+        )
         track_names = tuple(estimators)
         timeline = CommandTimeline(cfg.robot, dt, cfg.channel.uplink.delay.build())
         source = make_source(op, cfg.robot, dt)
@@ -399,6 +405,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         rec = Recorder(track_names, 1 << 15)
         link = _Link(rate)
         link.newest_stamp = first.stamp_ns
+        link.first_seq = first.seq + 1
         newest_pose = x0
         newest_step = first.step
         landings: list[tuple[int, float, float]] = []
@@ -440,6 +447,10 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
                     newest_pose = np.array([p.x, p.y, p.yaw])
                     newest_step = p.step
 
+        # Poses that arrived while the run was set up are older than its start:
+        # counted as received, not fused.
+        for p, _ in inbox.drain():
+            link.seq_ring[p.seq % SEQ_RING] = p.seq
         loop = RateLoop(rate)
         t0, t0_ns = time.monotonic(), time.time_ns()
         tick = 0

@@ -39,6 +39,8 @@ from tp_common.config import RobotConfig
 DELAY_WINDOW = 250
 #: Echoes needed before the realised delays replace the configured model.
 MIN_ECHOES = 20
+#: The median is taken again every this many echoes (it costs about 10 µs).
+MEDIAN_EVERY = 10
 #: Commands remembered for the echoes to be matched with (ticks).
 HISTORY_TICKS = 1 << 14
 
@@ -126,7 +128,7 @@ class CommandTimeline:
         self._delays.append(d)
         self.echoes += 1
         self.last_delay_s = d
-        if len(self._delays) >= MIN_ECHOES:
+        if len(self._delays) >= MIN_ECHOES and self.echoes % MEDIAN_EVERY == 0:
             self._delay_ticks = round(float(np.median(self._delays)) / self._dt)
         return d
 

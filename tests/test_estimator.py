@@ -259,3 +259,15 @@ def test_pmf_learned_online_is_as_good_as_the_model() -> None:
     """The delay model unknown: the pmf is learned from stamped arrivals."""
     e = _raster_errors("gamma", 0.1, 0.02, pmf_source="online")
     assert e["asekf_pmf"] <= 1.2 * e["replay"], e
+
+
+def test_closed_form_nis_matches_a_linear_solve() -> None:
+    from estimator.base import nis3
+
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        a = rng.normal(size=(3, 3))
+        S = a @ a.T + 1e-6 * np.eye(3)
+        y = rng.normal(size=3)
+        assert nis3(y, S) == pytest.approx(float(y @ np.linalg.solve(S, y)), rel=1e-8)
+    assert nis3(np.ones(3), np.zeros((3, 3))) == math.inf
