@@ -160,7 +160,6 @@ def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int
         collisions = CollisionCounter(max(1, round(COLLISION_QUIET_S / dt)))
         session = open_session(cfg.zenoh, "remote")
         stack.callback(session.close)
-        token = session.liveliness().declare_token(keys.remote_alive)
         pose_pub = session.declare_publisher(keys.out(REMOTE, "pose"))
         truth_pub = session.declare_publisher(keys.truth)
         odom_pub = session.declare_publisher(keys.out(REMOTE, "odom"))
@@ -170,6 +169,8 @@ def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int
         estop_sub = session.declare_subscriber(keys.inp(REMOTE, "estop"), on_estop)
         if camera is not None and not camera.wait_started(CAMERA_START_TIMEOUT_S):
             log.warning("camera: the renderer is not up; frames are skipped until it is")
+        # Alive means obeying commands: the token appears as the loop starts.
+        token = session.liveliness().declare_token(keys.remote_alive)
         odom_due = Schedule(rc.rate_hz, rc.odom_rate_hz).due
         contacts_due = Schedule(rc.rate_hz, COLLISION_CHECK_HZ).due
         camera_due = Schedule(rc.rate_hz, rc.camera_rate_hz).due

@@ -175,7 +175,7 @@ DISPLAY_ENTITIES = [
 ]
 
 
-def _config(tmp_path: Path, endpoint: str, extra: str = "") -> Path:
+def _config(tmp_path: Path, endpoint: str, legs: int = 2, leg_m: float = 0.8) -> Path:
     return write_config(
         tmp_path / "run.toml",
         f"""
@@ -191,10 +191,9 @@ mean_s = 0.1
 out_dir = "{tmp_path / "runs"}"
 settle_s = 0.5
 [operator.raster]
-legs = 2
-leg_m = 0.8
+legs = {legs}
+leg_m = {leg_m}
 step_m = 0.4
-{extra}
 """,
     )
 
@@ -297,7 +296,7 @@ class LineWatcher:
                     if t >= after and text in line:
                         return t
             time.sleep(0.005)
-        raise AssertionError(f"no {text!r} within {timeout_s} s")
+        raise AssertionError(f"no {text!r} within {timeout_s} s:\n{self.text()[-3000:]}")
 
     def text(self) -> str:
         with self._lock:
@@ -315,7 +314,7 @@ def test_faults_feedback_lost_and_robot_gone(
     """No pose for feedback_timeout_s: the operator says so at once and keeps
     predicting; the robot's liveliness gone: zero commands and the operator is
     told; the robot back: the path resumes."""
-    cfg = str(_config(tmp_path, endpoint, "legs = 3\nleg_m = 1.0"))
+    cfg = str(_config(tmp_path, endpoint, legs=3, leg_m=1.0))
     procs.append(start("channel", "--config", cfg))
     remote = start("remote_site", "--config", cfg)
     procs.append(remote)
@@ -331,7 +330,9 @@ def test_faults_feedback_lost_and_robot_gone(
         t_cut = time.monotonic()
         _query_channel(session, {"downlink": {"loss": {"model": "bernoulli", "prob": 1.0}}})
         t_lost = log.wait_for("feedback lost", t_cut, 5)
-        assert t_lost - t_cut < 0.2
+        # Poses already on the link still arrive for its 0.1 s delay; then the
+        # 0.05 s feedback timeout; the rest is margin for a busy machine.
+        assert t_lost - t_cut < 0.35
         time.sleep(0.5)
         t_fix = time.monotonic()
         _query_channel(session, {"downlink": {"loss": {"model": "none"}}})
@@ -350,10 +351,12 @@ def test_faults_feedback_lost_and_robot_gone(
         remote2 = start("remote_site", "--config", cfg)
         procs.append(remote2)
         t_back = log.wait_for("the robot is back", time.monotonic(), 60)
-        time.sleep(1.5)
-        moving = probe.commands_between(t_back + 0.1, time.monotonic())
+        deadline = time.monotonic() + 10
+        while probe.last_truth().x < 0.05:  # the new robot drives
+            assert time.monotonic() < deadline, probe.last_truth()
+            time.sleep(0.1)
+        moving = probe.commands_between(t_back, time.monotonic())
         assert any(abs(v) > 0.05 or abs(w) > 0.05 for v, w in moving)
-        assert probe.last_truth().x > 0.05  # the new robot drives
         operator.send_signal(signal.SIGINT)
         operator.wait(timeout=30)
         assert operator.returncode == 0, log.text()
