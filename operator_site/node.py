@@ -451,6 +451,10 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         # counted as received, not fused.
         for p, _ in inbox.drain():
             link.seq_ring[p.seq % SEQ_RING] = p.seq
+            if p.stamp_ns > link.newest_stamp:
+                link.newest_stamp = p.stamp_ns
+                newest_pose = np.array([p.x, p.y, p.yaw])
+                newest_step = p.step
         loop = RateLoop(rate)
         t0, t0_ns = time.monotonic(), time.time_ns()
         tick = 0
@@ -550,10 +554,13 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
                     fuse(state_ns)
             loop.record()
             # Ticks the loop could not keep up with (a stalled machine) are predicted
-            # with the command being applied, not dropped.
+            # with the command the robot keeps applying (the last one sent), not
+            # dropped; a scripted source moves on through them as time does.
             behind = int((time.monotonic() - t0) / dt) - tick
             if behind > 0:
                 for _ in range(behind):
+                    if commanding and not source.done:
+                        source.next(control_pose)
                     timeline.sent(tick, -1, 0, (v, w))
                     u = timeline.applied(tick)
                     for est in estimators.values():
