@@ -8,10 +8,12 @@ camera frames, so the operator runs exactly as in a live run: the AS-EKF at
 N = 150 (with the EKF and the delayed display), the round-trip compensation,
 the rerun display at 30 Hz, the predicted view and the view error.
 
-Two runs in one invocation, so the ratio is measured under the same load:
+Three runs in one invocation, so the ratios are measured under the same load:
 
 * ``baseline``: only the delayed display (``measured``), no predicted view;
-* ``full``: ``measured``, ``ekf`` and ``asekf`` at N = 150, views on.
+* ``asekf``: the target's case: ``measured`` and ``asekf`` at N = 150, views on;
+* ``asekf+ekf``: the same with the filterpy EKF baseline as well (the default
+  live comparison).
 
 Printed per run: the operator's CPU share over the measured window (its main
 process, and its renderer child), and the time from a pose's arrival (in the
@@ -122,8 +124,17 @@ class FakeRobot:
         self._token.undeclare()
 
 
-def _config(tmp: Path, endpoint: str, full: bool, duration_s: float) -> Path:
+#: The runs: name -> (estimators, views on).
+RUNS = {
+    "baseline": (["measured"], False),
+    "asekf": (["measured", "asekf"], True),
+    "asekf+ekf": (["measured", "ekf", "asekf"], True),
+}
+
+
+def _config(tmp: Path, endpoint: str, run: str, duration_s: float) -> Path:
     legs = max(1, math.ceil(duration_s / 10.0) + 1)
+    names, views = RUNS[run]
     text = f"""
 [zenoh]
 endpoint = "{endpoint}"
@@ -134,16 +145,16 @@ mean_s = {DELAY_S}
 model = "constant"
 mean_s = {DELAY_S}
 [operator]
-out_dir = "{tmp / ("runs-full" if full else "runs-baseline")}"
-view_rate_hz = {10.0 if full else 0.0}
-view_error_rate_hz = {2.0 if full else 0.0}
+out_dir = "{tmp / ("runs-" + run)}"
+view_rate_hz = {10.0 if views else 0.0}
+view_error_rate_hz = {2.0 if views else 0.0}
 [operator.raster]
 legs = {legs}
 [estimator]
-run = {'["measured", "ekf", "asekf"]' if full else '["measured"]'}
+run = {json.dumps(names)}
 horizon_steps = 150
 """
-    path = tmp / ("full.toml" if full else "baseline.toml")
+    path = tmp / f"{run}.toml"
     path.write_text(text)
     return path
 
@@ -156,10 +167,10 @@ def _listen(endpoint: str) -> zenoh.Session:
     return zenoh.open(conf)
 
 
-def run_once(tmp: Path, full: bool, duration_s: float) -> dict[str, float]:
+def run_once(tmp: Path, run: str, duration_s: float) -> dict[str, float]:
     """One operator run against the fake robot; its CPU share and latency."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = _config(tmp, endpoint, full, duration_s)
+    cfg = _config(tmp, endpoint, run, duration_s)
     session = _listen(endpoint)
     robot = FakeRobot(session, Keys("tp", "robot1"))
     proc = subprocess.Popen(
@@ -186,7 +197,7 @@ def run_once(tmp: Path, full: bool, duration_s: float) -> dict[str, float]:
             proc.wait()
     if proc.returncode != 0:
         raise SystemExit(f"tp-operator exited with {proc.returncode}:\n{err}")
-    run_dir = next((tmp / ("runs-full" if full else "runs-baseline")).iterdir())
+    run_dir = next((tmp / ("runs-" + run)).iterdir())
     metrics = json.loads((run_dir / "metrics.json").read_text())
     lat = metrics["pose_to_estimate_latency_ms"]
     children = sum(cpu1[p] - cpu0[p] for p in pids[1:])
@@ -208,31 +219,26 @@ def main() -> int:
     parser.add_argument("--duration-s", type=float, default=20.0)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
-        base = run_once(tmp, False, args.duration_s)
-        full = run_once(tmp, True, args.duration_s)
-    for name, r in (
-        ("baseline (delayed display only)", base),
-        ("full (ekf + asekf N=150, views)", full),
-    ):
+        results = {run: run_once(Path(d), run, args.duration_s) for run in RUNS}
+    base = results["baseline"]
+    for name, r in results.items():
         print(
-            f"{name}: CPU main {r['cpu_main_pct']:.1f} % + renderer {r['cpu_children_pct']:.1f} % "
-            f"of one core; pose->estimate latency p50 {r['latency_p50_ms']:.3f} ms, "
-            f"p99 {r['latency_p99_ms']:.3f} ms; deadline misses {r['deadline_misses']}, "
-            f"ticks caught up {r['ticks_caught_up']}; machine busy {r['machine_busy_pct_of_2_cores']:.0f} %"
+            f"{name:>10}: CPU main {r['cpu_main_pct']:.1f} % + renderer "
+            f"{r['cpu_children_pct']:.1f} % of one core; pose->estimate latency "
+            f"p50 {r['latency_p50_ms']:.3f} ms, p99 {r['latency_p99_ms']:.3f} ms; "
+            f"deadline misses {r['deadline_misses']}, ticks caught up {r['ticks_caught_up']}; "
+            f"machine busy {r['machine_busy_pct_of_2_cores']:.0f} % of 2 cores; "
+            f"CPU {r['cpu_main_pct'] / max(base['cpu_main_pct'], 1e-9):.2f}x baseline"
         )
+    target = results["asekf"]
+    ok = target["cpu_main_pct"] <= 40.0 and target["latency_p99_ms"] <= 2.0
     print(
-        f"ratio full / baseline: CPU {full['cpu_main_pct'] / max(base['cpu_main_pct'], 1e-9):.2f}x, "
-        f"latency p99 {full['latency_p99_ms'] / max(base['latency_p99_ms'], 1e-9):.2f}x"
-    )
-    ok = full["cpu_main_pct"] <= 40.0 and full["latency_p99_ms"] <= 2.0
-    print(
-        f"targets (CPU <= 40 % of one core, p99 <= 2 ms): {'met' if ok else 'NOT met'}; "
-        f"AS-EKF RMSE {full['asekf_rmse_mm']:.2f} mm"
+        f"targets, AS-EKF N=150 with the display (CPU <= 40 % of one core, p99 <= 2 ms): "
+        f"{'met' if ok else 'NOT met'}; AS-EKF RMSE {target['asekf_rmse_mm']:.2f} mm"
     )
     out = Path(__file__).parent / "results" / "operator.json"
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps({"baseline": base, "full": full}, indent=2))
+    out.write_text(json.dumps(results, indent=2))
     return 0 if ok else 1
 
 

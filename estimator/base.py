@@ -152,13 +152,13 @@ class EstimatorBase:
         self, zs: np.ndarray, lags: Sequence[int], seqs: Sequence[int] | None = None
     ) -> int:
         zs = np.asarray(zs, dtype=float)
-        finite = (
-            np.isfinite(zs).all(axis=1) if zs.ndim == 2 and zs.shape[1] == 3
-            else np.zeros(len(zs), dtype=bool)
-        )  # fmt: skip
+        # Plain floats: for the one or two rows of a tick, numpy's per-call
+        # overhead would cost more than the check itself.
+        rows = zs.tolist() if zs.ndim == 2 and zs.shape[1] == 3 else [[math.nan]] * len(zs)
         keep: list[int] = []
         for i, lag in enumerate(lags):
-            if not finite[i]:
+            r = rows[i]
+            if not (math.isfinite(r[0]) and math.isfinite(r[1]) and math.isfinite(r[2])):
                 self.stats.rejected_nonfinite += 1
                 continue
             if lag < 0 or (self.max_lag is not None and lag > self.max_lag):

@@ -65,6 +65,10 @@ _SOLID = rr.components.FillMode.Solid
 _WIRE = rr.components.FillMode.MajorWireframe
 #: How often the buffered plots are sent (s of display time).
 PLOT_PERIOD_S = 0.5
+#: A path gets a new point when the pose has moved this far (m, L1).
+PATH_STEP_M = 0.005
+#: The heading arrows and the people are logged every this many frames.
+SLOW_EVERY = 3
 #: Scale of the covariance ellipse (standard deviations).
 ELLIPSE_SIGMA = 3.0
 _ELLIPSE_T = np.linspace(0.0, 2.0 * math.pi, 49)
@@ -230,15 +234,20 @@ class Display:
         people's positions (k, 2). It is logged in pieces by :meth:`pump`."""
         poses = {n: np.array(v, dtype=float) for n, v in poses.items() if np.all(np.isfinite(v))}
         for n, v in poses.items():
-            self._paths.setdefault(n, []).append((float(v[0]), float(v[1])))
+            path = self._paths.setdefault(n, [])
+            x, y = float(v[0]), float(v[1])
+            if not path or abs(x - path[-1][0]) + abs(y - path[-1][1]) >= PATH_STEP_M:
+                path.append((x, y))
         pieces = self._pieces
         pieces.clear()  # a frame not yet logged is superseded, not queued behind
         for n, v in poses.items():
             pieces.append(lambda n=n, v=v: self._log_robot(t_s, n, v))  # type: ignore[misc]
-        pieces.append(lambda: self._log_headings(t_s, poses))
+        slow = self._frames % SLOW_EVERY == 0
+        if slow:
+            pieces.append(lambda: self._log_headings(t_s, poses))
         if cov_xy is not None and "asekf" in poses:
             pieces.append(lambda: self._log_ellipse(t_s, poses["asekf"], cov_xy))
-        if people_xy is not None and len(people_xy):
+        if slow and people_xy is not None and len(people_xy):
             pieces.append(lambda: self._log_people(t_s, people_xy))
         if self._paths:
             names = list(self._paths)

@@ -39,8 +39,8 @@ from tp_common.config import RobotConfig
 DELAY_WINDOW = 250
 #: Echoes needed before the realised delays replace the configured model.
 MIN_ECHOES = 20
-#: The median is taken again every this many echoes (it costs about 10 µs).
-MEDIAN_EVERY = 10
+#: The median is taken again every this many echoes (0.1 s of them at 500 Hz).
+MEDIAN_EVERY = 50
 #: Commands remembered for the echoes to be matched with (ticks).
 HISTORY_TICKS = 1 << 14
 
