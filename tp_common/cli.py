@@ -36,12 +36,21 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="run configuration (TOML)")
     z = parser.add_argument_group("zenoh")
     z.add_argument("--mode", choices=ZENOH_MODES, help="Zenoh session mode")
-    z.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to")
-    z.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on")
-    z.add_argument("--zenoh-config", metavar="FILE", help="Zenoh json5 configuration file")
+    add_endpoint_args(z)
     z.add_argument("--namespace", help="key-expression namespace (default: tp)")
     z.add_argument("--robot-id", help="robot id in key expressions (default: robot1)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def add_endpoint_args(group: argparse._ActionsContainer) -> None:
+    """Add ``--connect``, ``--listen`` (repeatable) and ``--zenoh-config`` to ``group``."""
+    group.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to"
+    )
+    group.add_argument(
+        "--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on"
+    )
+    group.add_argument("--zenoh-config", metavar="FILE", help="Zenoh json5 configuration file")
 
 
 def zenoh_overrides(args: argparse.Namespace) -> dict[str, Any]:

@@ -6,6 +6,10 @@ ephemeral loopback port so that Zenoh's gossip can join them directly (for the
 ground truth and liveliness, which never pass through the channel). Multicast
 scouting is always off unless a ``--zenoh-config`` file turns it on: two runs on
 one LAN must never see each other.
+
+Router topology (``tp-router``, see ``docs/deploy.md``): the router listens on
+``[zenoh] endpoint`` and every process in client mode connects to it and listens
+nowhere.
 """
 
 from __future__ import annotations
@@ -21,6 +25,8 @@ from tp_common.config import ZenohConfig
 
 #: The process that listens on the configured endpoint by default.
 HUB_ROLE = "channel"
+#: ``tp-router``: listens on the configured endpoint when it runs.
+ROUTER_ROLE = "router"
 
 
 class SessionError(RuntimeError):
@@ -39,12 +45,17 @@ def endpoints_for(zcfg: ZenohConfig, role: str) -> Endpoints:
     """The endpoints a process of ``role`` uses under ``zcfg``.
 
     Explicit ``connect``/``listen`` lists (from the config or the flags) replace
-    the defaults; otherwise the hub (the channel) listens on ``zcfg.endpoint``
-    and every other process connects to it.
+    the defaults; otherwise the hub (the channel, or ``tp-router`` when there is
+    one) listens on ``zcfg.endpoint`` and every other process connects to it.
     """
-    if role == HUB_ROLE:
-        listen: tuple[str, ...] = (zcfg.endpoint,)
-        connect: tuple[str, ...] = ()
+    if zcfg.mode == "client":
+        # A client talks only to the router it connects to: listening would only
+        # take the router's port on a shared host.
+        listen: tuple[str, ...] = ()
+        connect: tuple[str, ...] = (zcfg.endpoint,)
+    elif role in (HUB_ROLE, ROUTER_ROLE):
+        listen = (zcfg.endpoint,)
+        connect = ()
     else:
         listen = (_ephemeral_like(zcfg.endpoint),) if zcfg.mode == "peer" else ()
         connect = (zcfg.endpoint,)
@@ -80,19 +91,36 @@ def build_zenoh_config(zcfg: ZenohConfig, role: str) -> zenoh.Config:
         # The file is the base: only endpoints given explicitly (flags or the
         # [zenoh] connect/listen keys) replace its own.
         if zcfg.listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(zcfg.listen)))
+            _insert_endpoints(conf, "listen", zcfg.listen)
         if zcfg.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(zcfg.connect)))
+            _insert_endpoints(conf, "connect", zcfg.connect)
     else:
         eps = endpoints_for(zcfg, role)
-        conf.insert_json5("listen/endpoints", json.dumps(list(eps.listen)))
-        conf.insert_json5("connect/endpoints", json.dumps(list(eps.connect)))
+        _insert_endpoints(conf, "listen", eps.listen)
+        _insert_endpoints(conf, "connect", eps.connect)
     return conf
 
 
+def _insert_endpoints(conf: zenoh.Config, which: str, endpoints: tuple[str, ...]) -> None:
+    try:
+        conf.insert_json5(f"{which}/endpoints", json.dumps(list(endpoints)))
+    except zenoh.ZError as exc:
+        raise SessionError(f"--{which} {' '.join(endpoints)}: {_first_line(exc)}") from None
+
+
 def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
+    """Zenoh's error as one line, without its Rust wrappers and source locations."""
+    text = str(exc).strip()
+    m = re.search(r'msg: "(.*?)"', text)
+    if m:  # Json5Err(Message { msg: "...", location: ... })
+        text = m.group(1)
+    pos = re.match(r"-->\s*(\d+):(\d+)", text)
+    expected = re.search(r"^\s*= (.+)$", text, re.M)
+    if pos and expected:  # a json5 syntax error, drawn over several lines
+        text = f"line {pos.group(1)}, column {pos.group(2)}: {expected.group(1)}"
+    text = re.sub(r" at /\S+\.rs:\d+\.?", "", text)
+    lines = text.strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
 
 
 def _explain(msg: str, eps: Endpoints) -> str:
