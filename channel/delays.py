@@ -293,6 +293,9 @@ class TraceDelay(DelayModel):
         return float(self.delays_s.std())
 
 
+#: Longest delay a model may have as its mean or standard deviation, or draw (s).
+MAX_DELAY_S = 3600.0
+
 #: Ways a trace is replayed.
 TRACE_MODES = ("loop", "sample")
 
@@ -338,10 +341,6 @@ def make_delay(
         raise ValueError("parameters must be finite")
     if any(v < 0.0 for v in values):
         raise ValueError("parameters must be >= 0")
-    if model == "constant":
-        if std_s != 0.0:
-            raise ValueError("a constant delay has std 0")
-        return ConstantDelay(mean_s)
     if model == "trace":
         if not trace_file:
             raise ValueError("a trace delay needs trace_file")
@@ -349,6 +348,29 @@ def make_delay(
             return TraceDelay.from_csv(trace_file, trace_mode)
         except OSError as exc:
             raise ValueError(f"cannot read trace_file: {exc.strerror}") from None
+    try:
+        built = _make_parametric(model, mean_s, std_s, shape, scale_s)
+        # Parameters in range one by one can still make a model whose derived
+        # parameters overflow, or that draws inf or nan (e.g. a tiny mean with a
+        # huge std): such a model would hold messages forever or break the
+        # release order, so it is refused here, once, for every caller.
+        probe = np.random.default_rng(0)
+        moments = (built.mean_s, built.std_s)
+        draws = [built.sample(probe) for _ in range(16)]
+    except ArithmeticError:
+        raise ValueError("parameters out of range") from None
+    if not all(math.isfinite(v) and 0.0 <= v <= MAX_DELAY_S for v in (*moments, *draws)):
+        raise ValueError(f"the delay's mean, std and draws must be finite and <= {MAX_DELAY_S} s")
+    return built
+
+
+def _make_parametric(
+    model: str, mean_s: float, std_s: float, shape: float, scale_s: float
+) -> DelayModel:
+    if model == "constant":
+        if std_s != 0.0:
+            raise ValueError("a constant delay has std 0")
+        return ConstantDelay(mean_s)
     if model == "gamma" and (shape > 0.0 or scale_s > 0.0):
         if not (shape > 0.0 and scale_s > 0.0):
             raise ValueError("a gamma by shape and scale needs both > 0")

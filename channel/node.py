@@ -1,4 +1,5 @@
-"""The channel process: forwards both directions through their impairments.
+"""The channel process: forwards both directions of one or many robots through their
+impairments.
 
 Downlink: ``<ns>/<robot>/remote/out/<topic>`` -> ``<ns>/<robot>/operator/in/<topic>``;
 uplink: ``<ns>/<robot>/operator/out/<topic>`` -> ``<ns>/<robot>/remote/in/<topic>``.
@@ -7,9 +8,18 @@ real network would, malformed messages included.
 
 Decisions made here:
 
+* Robots: one process serves the robot of ``[zenoh] robot_id`` (the default),
+  a list of robots, or every robot of the namespace (``*``: each robot is
+  served from its first message or configuration query on, up to
+  :data:`MAX_ROBOTS`). Each robot keeps its own keys, links, models,
+  counters, ``channel/config`` queryable and ``channel/stats`` topic;
+  reconfiguring one robot's channel changes no other's.
+* Randomness: each direction of each robot draws from its own generator,
+  seeded from ``[channel] seed`` and the robot's id alone (:func:`link_rngs`),
+  so a robot's loss, duplication and delay sequence for the same messages does
+  not depend on which other robots share the process, or on when they appear.
 * Each message is, in this order, lost or kept (loss model), duplicated or not,
-  then given its delay; the random draws come from the direction's own
-  generator, so a seed gives the same sequence for the same messages.
+  then given its delay.
 * Ordering: with ``reorder = true`` each copy gets an independent delay and may
   overtake earlier ones (a multipath network); with ``reorder = false`` a
   message is never released before an earlier one on the same key (FIFO, as
@@ -17,18 +27,24 @@ Decisions made here:
 * Bandwidth: bulk topics (camera frames) are serialised through the direction's
   ``bandwidth_bytes_per_s`` before their delay; commands and poses are not held
   behind them (they model control traffic with its own reserved share).
+* One release thread (:class:`~channel.scheduler.Scheduler`) serves every
+  robot: delays are kept against one clock, and many robots cost batches, not
+  threads.
 * Live reconfiguration: the queryable ``<ns>/<robot>/channel/config`` returns the
-  current models (JSON); a query with a JSON payload such as
+  robot's current models (JSON); a query with a JSON payload such as
   ``{"downlink": {"delay": {"model": "constant", "mean_s": 0.2}}}`` replaces
   them. A bad request gets an error reply naming the problem and changes nothing.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import sys
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import msgpack
@@ -51,6 +67,17 @@ TOPIC_PRIORITY = {"cmd_vel": 0, "estop": 0, "pose": 1, "odom": 1, "camera": 5}
 BULK_PRIORITY = 5
 #: Priority of topics not listed above.
 DEFAULT_PRIORITY = 3
+#: ``robots`` value that serves every robot of the namespace.
+ANY_ROBOT = "*"
+#: Most robots served with ``*``: traffic of further robot ids is dropped and
+#: counted, so that a flood of made-up ids cannot exhaust the process.
+MAX_ROBOTS = 256
+#: The two directions: name, source site, destination site.
+DIRECTIONS = (("downlink", REMOTE, OPERATOR), ("uplink", OPERATOR, REMOTE))
+#: How often a thread waiting for the GIL asks for it (s); Python's default is 5 ms.
+GIL_SWITCH_INTERVAL_S = 0.5e-3
+#: Largest configuration request read (bytes); larger ones are refused unread.
+MAX_REQUEST_BYTES = 64 * 1024
 
 
 @dataclass
@@ -63,18 +90,27 @@ class LinkStats:
     release: ReleaseStats = field(default_factory=ReleaseStats)
 
     def summary(self) -> dict[str, float | int]:
-        """Counters and release-error figures (errors in µs)."""
-        errs = np.asarray(self.release.errors_s) * 1e6
+        """Counters and release-error figures over the whole run (errors in µs)."""
+        p50, p99 = self.release.percentiles_s((50.0, 99.0))
         return {
             "received": self.received,
             "forwarded": self.release.released,
             "lost": self.lost,
             "duplicated": self.duplicated,
             "late": self.release.late,
-            "release_error_p50_us": float(np.median(errs)) if errs.size else 0.0,
-            "release_error_p99_us": float(np.percentile(errs, 99)) if errs.size else 0.0,
+            "release_error_p50_us": p50 * 1e6,
+            "release_error_p99_us": p99 * 1e6,
             "release_error_max_us": self.release.max_error_s * 1e6,
         }
+
+
+def link_rngs(seed: int, robot_id: str) -> dict[str, np.random.Generator]:
+    """The generators of a robot's two directions, from the channel's seed and the
+    robot's id only (a stable hash of it, not Python's salted ``hash``)."""
+    robot_key = int.from_bytes(hashlib.sha256(robot_id.encode()).digest()[:8], "little")
+    seeds = np.random.SeedSequence(seed, spawn_key=(robot_key,)).spawn(len(DIRECTIONS))
+    names = [name for name, _, _ in DIRECTIONS]
+    return {name: np.random.default_rng(s) for name, s in zip(names, seeds, strict=True)}
 
 
 class Impairer:
@@ -134,7 +170,11 @@ class Impairer:
 
 
 class Link:
-    """One direction of the emulated network: subscribe, impair, release, publish."""
+    """One direction of one robot's emulated network: impair, release, publish.
+
+    It does not subscribe by itself: :class:`Channel` hands it each message with
+    :meth:`forward` (from a subscriber of this robot, or of every robot).
+    """
 
     def __init__(
         self,
@@ -142,7 +182,6 @@ class Link:
         session: zenoh.Session,
         scheduler: Scheduler,
         keys: Keys,
-        src_site: str,
         dst_site: str,
         cfg: LinkConfig,
         rng: np.random.Generator,
@@ -151,10 +190,9 @@ class Link:
         self.impairer = Impairer(cfg, rng)
         self._session = session
         self._scheduler = scheduler
-        self._src_prefix = f"{keys.root}/{src_site}/out/"
         self._dst_prefix = f"{keys.root}/{dst_site}/in/"
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._sub = session.declare_subscriber(f"{self._src_prefix}**", self._on_sample)
+        self._pub_lock = threading.Lock()
 
     @property
     def cfg(self) -> LinkConfig:
@@ -170,62 +208,72 @@ class Link:
         """Replace the direction's models."""
         self.impairer.reconfigure(cfg)
 
-    def _publisher(self, key: str) -> zenoh.Publisher:
-        pub = self._publishers.get(key)
+    def _publisher(self, topic: str) -> zenoh.Publisher:
+        pub = self._publishers.get(topic)
         if pub is None:
-            pub = self._session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK
-            )
-            self._publishers[key] = pub
+            with self._pub_lock:  # two receiving threads may meet a new topic at once
+                pub = self._publishers.get(topic)
+                if pub is None:
+                    pub = self._session.declare_publisher(
+                        self._dst_prefix + topic, congestion_control=zenoh.CongestionControl.BLOCK
+                    )
+                    self._publishers[topic] = pub
         return pub
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        now = time.monotonic()
-        topic = str(sample.key_expr)[len(self._src_prefix) :]
-        payload = sample.payload.to_bytes()
+    def forward(self, now_s: float, topic: str, payload: bytes) -> None:
+        """Impair one message received at monotonic ``now_s`` on ``<src>/out/<topic>``
+        and publish its copies on ``<dst>/in/<topic>`` when they are due."""
         priority = TOPIC_PRIORITY.get(topic.split("/")[0], DEFAULT_PRIORITY)
-        targets = self.impairer.admit(now, topic, len(payload), priority)
+        targets = self.impairer.admit(now_s, topic, len(payload), priority)
         if not targets:
             return
-        pub = self._publisher(self._dst_prefix + topic)
+        pub = self._publisher(topic)
+        release = self.stats.release
         for target in targets:
             if self._scheduler.due_now(target):
                 # No delay left and nothing due before it: forward from this thread
                 # (a hand-off to the release thread would add ~100 µs).
                 pub.put(payload)
-                self.stats.release.record(time.monotonic() - target)
+                release.record(time.monotonic() - target)
                 continue
             self._scheduler.schedule(
-                target, lambda: pub.put(payload), priority=priority, stats=self.stats.release
+                target, lambda: pub.put(payload), priority=priority, stats=release
             )
 
     def close(self) -> None:
-        """Stop receiving."""
-        self._sub.undeclare()
+        """Stop publishing."""
+        with self._pub_lock:
+            for pub in self._publishers.values():
+                pub.undeclare()
+            self._publishers.clear()
 
 
 class ConfigService:
-    """The ``channel/config`` queryable: read or replace the links' models."""
+    """One robot's ``channel/config`` requests: read or replace its links' models.
 
-    def __init__(self, session: zenoh.Session, key: str, cfg: RunConfig, links: dict[str, Link]):
+    Pure request handling (no Zenoh): :class:`Channel` answers queries with it.
+    """
+
+    def __init__(self, cfg: RunConfig, links: dict[str, Link]) -> None:
         self._cfg = cfg
         self._links = links
         self._lock = threading.Lock()
         self.updates = 0
         self.refused = 0
-        self._q = session.declare_queryable(key, self._on_query)
 
     def current(self) -> dict[str, object]:
         """The links' configurations as JSON-able tables."""
         return {name: as_table(link.cfg) for name, link in self._links.items()}
 
-    def _on_query(self, query: zenoh.Query) -> None:
-        payload = query.payload
-        if payload is None or not payload.to_bytes():
-            query.reply(query.key_expr, json.dumps(self.current()))
-            return
+    def handle(self, request_bytes: bytes) -> tuple[bool, str]:
+        """Answer one request: ``(True, current models as JSON)`` for an empty one or a
+        valid update (applied), ``(False, reason)`` for a bad one (nothing changed)."""
+        if not request_bytes:
+            return True, json.dumps(self.current())
         try:
-            request = json.loads(payload.to_bytes())
+            if len(request_bytes) > MAX_REQUEST_BYTES:
+                raise ValueError(f"the request is larger than {MAX_REQUEST_BYTES} bytes")
+            request = json.loads(request_bytes)
             if not isinstance(request, dict) or not request:
                 raise ValueError("the request must be a non-empty JSON object")
             unknown = set(request) - set(self._links)
@@ -237,54 +285,234 @@ class ConfigService:
                 for name, link in self._links.items():
                     link.reconfigure(getattr(new.channel, name))
                 self.updates += 1
-        except (ValueError, ConfigError) as exc:  # JSONDecodeError is a ValueError
-            self.refused += 1
-            log.warning("refused a reconfiguration: %s", exc)
-            query.reply_err(str(exc))
-            return
+        except (ValueError, ConfigError, RecursionError, TypeError, ArithmeticError) as exc:
+            # JSONDecodeError and UnicodeDecodeError are ValueErrors; a deeply
+            # nested request exhausts the parser's recursion. The configuration
+            # loader is meant to turn every bad value into a ConfigError, but a
+            # request from the network must never escape as an exception
+            # whatever it holds (a list as a model name raises TypeError there,
+            # a huge mean_steps OverflowError): it is refused all the same.
+            with self._lock:
+                self.refused += 1
+            if isinstance(exc, RecursionError):
+                reason = "nested too deeply"
+            elif isinstance(exc, ValueError | ConfigError):
+                reason = str(exc)
+            else:
+                reason = f"bad value ({type(exc).__name__}: {exc})"
+            log.debug("refused a reconfiguration: %s", reason)
+            return False, reason
         log.info("reconfigured: %s", json.dumps(request))
-        query.reply(query.key_expr, json.dumps(self.current()))
+        return True, json.dumps(self.current())
+
+    def summary(self) -> dict[str, int]:
+        """Requests applied and refused."""
+        with self._lock:
+            return {"updates": self.updates, "refused": self.refused}
+
+
+class RobotChannel:
+    """One robot's two directions, their configuration and their counters."""
+
+    def __init__(
+        self, session: zenoh.Session, scheduler: Scheduler, keys: Keys, cfg: RunConfig
+    ) -> None:
+        self.keys = keys
+        rngs = link_rngs(cfg.channel.seed, keys.robot_id)
+        self.links = {
+            name: Link(name, session, scheduler, keys, dst, getattr(cfg.channel, name), rngs[name])
+            for name, _, dst in DIRECTIONS
+        }
+        self.config = ConfigService(cfg, self.links)
+
+    def summary(self) -> dict[str, object]:
+        """What ``channel/stats`` carries: each direction's counters and the
+        configuration requests."""
+        out: dict[str, object] = {n: link.stats.summary() for n, link in self.links.items()}
+        out["config"] = self.config.summary()
+        return out
 
     def close(self) -> None:
-        """Stop answering."""
-        self._q.undeclare()
+        """Stop publishing."""
+        for link in self.links.values():
+            link.close()
 
 
-def run_channel(cfg: RunConfig, stop: StopFlag) -> int:
-    """Run the channel until ``stop`` is set; print the counters at exit."""
-    keys = Keys(cfg.zenoh.namespace, cfg.zenoh.robot_id)
+class Channel:
+    """The network emulator of one process: the robots it serves and their links.
+
+    Parameters
+    ----------
+    session : the process's Zenoh session.
+    cfg : the run configuration; every robot starts with its ``[channel]`` section.
+    robots : robot ids to serve, or ``None`` for every robot of the namespace.
+    """
+
+    def __init__(self, session: zenoh.Session, cfg: RunConfig, robots: Sequence[str] | None):
+        self._session = session
+        self._cfg = cfg
+        self._ns = cfg.zenoh.namespace
+        self._scheduler = Scheduler()
+        self._lock = threading.Lock()
+        self.robots: dict[str, RobotChannel] = {}
+        #: Messages of robots beyond :data:`MAX_ROBOTS`, dropped.
+        self.unserved = 0
+        self._stats_pubs: dict[str, zenoh.Publisher] = {}
+        self._decls: list[zenoh.Subscriber[None] | zenoh.Queryable[None]] = []
+        if robots is None:
+            for name, src, _ in DIRECTIONS:
+                self._decls.append(
+                    session.declare_subscriber(
+                        f"{self._ns}/*/{src}/out/**", self._any_robot_handler(name, src)
+                    )
+                )
+            self._decls.append(
+                session.declare_queryable(f"{self._ns}/*/channel/config", self._on_query)
+            )
+            return
+        for robot_id in robots:
+            rc = self._add(robot_id)
+            assert rc is not None
+            for name, src, _ in DIRECTIONS:
+                prefix = f"{rc.keys.root}/{src}/out/"
+                self._decls.append(
+                    session.declare_subscriber(
+                        f"{prefix}**", self._one_robot_handler(rc.links[name], len(prefix))
+                    )
+                )
+            self._decls.append(
+                session.declare_queryable(f"{rc.keys.root}/channel/config", self._answerer(rc))
+            )
+
+    def _add(self, robot_id: str) -> RobotChannel | None:
+        """The robot's channel, made on first use; ``None`` beyond :data:`MAX_ROBOTS`."""
+        with self._lock:
+            rc = self.robots.get(robot_id)
+            if rc is None:
+                if len(self.robots) >= MAX_ROBOTS:
+                    self.unserved += 1
+                    return None
+                rc = RobotChannel(
+                    self._session, self._scheduler, Keys(self._ns, robot_id), self._cfg
+                )
+                self.robots[robot_id] = rc
+                log.info("serving robot %s", rc.keys.root)
+            return rc
+
+    @staticmethod
+    def _one_robot_handler(link: Link, prefix_len: int) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            now = time.monotonic()
+            link.forward(now, str(sample.key_expr)[prefix_len:], sample.payload.to_bytes())
+
+        return on_sample
+
+    def _any_robot_handler(self, direction: str, src_site: str) -> Callable[[zenoh.Sample], None]:
+        ns_len = len(self._ns) + 1
+        site_len = len(src_site) + len("/out/")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            now = time.monotonic()
+            robot_id, _, rest = str(sample.key_expr)[ns_len:].partition("/")
+            rc = self.robots.get(robot_id) or self._add(robot_id)
+            if rc is None:
+                return
+            rc.links[direction].forward(now, rest[site_len:], sample.payload.to_bytes())
+
+        return on_sample
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        """A configuration query when every robot is served: the key names the robot."""
+        robot_id = str(query.key_expr)[len(self._ns) + 1 :].partition("/")[0]
+        rc = None if "*" in robot_id or "$" in robot_id else self._add(robot_id)
+        if rc is None:
+            query.reply_err("name one robot: <ns>/<robot>/channel/config")
+            return
+        self._answer(query, rc)
+
+    def _answerer(self, rc: RobotChannel) -> Callable[[zenoh.Query], None]:
+        return lambda query: self._answer(query, rc)
+
+    @staticmethod
+    def _answer(query: zenoh.Query, rc: RobotChannel) -> None:
+        payload = query.payload
+        ok, text = rc.config.handle(payload.to_bytes() if payload is not None else b"")
+        if ok:
+            query.reply(f"{rc.keys.root}/channel/config", text)
+        else:
+            query.reply_err(text)
+
+    def publish_stats(self) -> None:
+        """Publish every robot's counters on ``<ns>/<robot>/channel/stats``."""
+        with self._lock:
+            robots = list(self.robots.values())
+        for rc in robots:
+            pub = self._stats_pubs.get(rc.keys.robot_id)
+            if pub is None:
+                pub = self._session.declare_publisher(f"{rc.keys.root}/channel/stats")
+                self._stats_pubs[rc.keys.robot_id] = pub
+            pub.put(msgpack.packb(rc.summary()))
+
+    def close(self) -> None:
+        """Stop receiving and answering; messages not yet due are discarded."""
+        for decl in self._decls:
+            decl.undeclare()
+        self._scheduler.close()
+        for rc in self.robots.values():
+            rc.close()
+        for pub in self._stats_pubs.values():
+            pub.undeclare()
+
+    def report(self, single: bool) -> list[str]:
+        """One line per direction and robot (the robot named unless ``single``)."""
+        lines = []
+        for robot_id, rc in sorted(self.robots.items()):
+            who = "" if single else f"{robot_id} "
+            for link in rc.links.values():
+                s = link.stats.summary()
+                lines.append(
+                    f"tp-channel: {who}{link.name}: received {s['received']}, forwarded "
+                    f"{s['forwarded']}, lost {s['lost']}, duplicated {s['duplicated']}, "
+                    f"late {s['late']}, release error p50 {s['release_error_p50_us']:.0f} µs "
+                    f"p99 {s['release_error_p99_us']:.0f} µs"
+                )
+        if self.unserved:
+            lines.append(f"tp-channel: {self.unserved} messages of robots beyond {MAX_ROBOTS}")
+        return lines
+
+
+def run_channel(cfg: RunConfig, stop: StopFlag, robots: Sequence[str] | None = ()) -> int:
+    """Run the channel until ``stop`` is set; print the counters at exit.
+
+    Parameters
+    ----------
+    robots : robot ids to serve; empty for ``[zenoh] robot_id`` alone, ``None``
+        (or ``["*"]``) for every robot of the namespace.
+    """
+    if robots is not None and ANY_ROBOT in robots:
+        robots = None
+    elif robots is not None and not robots:
+        robots = (cfg.zenoh.robot_id,)
+    # The release thread shares the GIL with the receiving threads; by default a
+    # thread waits up to 5 ms for it while another runs, which is what a message
+    # would be late by. Asking for it back every 0.5 ms keeps releases on time
+    # under load (the cost: more frequent switches, a few % of a core).
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     session = open_session(cfg.zenoh, "channel")
-    seeds = np.random.SeedSequence(cfg.channel.seed).spawn(2)
-    scheduler = Scheduler()
-    links = {
-        "downlink": Link(
-            "downlink", session, scheduler, keys, REMOTE, OPERATOR, cfg.channel.downlink,
-            np.random.default_rng(seeds[0]),
-        ),
-        "uplink": Link(
-            "uplink", session, scheduler, keys, OPERATOR, REMOTE, cfg.channel.uplink,
-            np.random.default_rng(seeds[1]),
-        ),
-    }  # fmt: skip
-    service = ConfigService(session, f"{keys.root}/channel/config", cfg, links)
-    stats_pub = session.declare_publisher(f"{keys.root}/channel/stats")
-    log.info("forwarding %s: %s", keys.root, json.dumps(service.current()))
+    channel = Channel(session, cfg, robots)
+    where = (
+        f"{cfg.zenoh.namespace}/{ANY_ROBOT}"
+        if robots is None
+        else ", ".join(f"{cfg.zenoh.namespace}/{r}" for r in robots)
+    )
+    log.info("forwarding %s: %s", where, json.dumps(as_table(cfg.channel)))
     try:
         while not stop.wait(1.0):
-            stats_pub.put(msgpack.packb({n: link.stats.summary() for n, link in links.items()}))
+            channel.publish_stats()
     finally:
-        service.close()
-        for link in links.values():
-            link.close()
-        scheduler.close()
-        for link in links.values():
-            s = link.stats.summary()
-            print(
-                f"tp-channel: {link.name}: received {s['received']}, forwarded "
-                f"{s['forwarded']}, lost {s['lost']}, duplicated {s['duplicated']}, "
-                f"late {s['late']}, release error p50 {s['release_error_p50_us']:.0f} µs "
-                f"p99 {s['release_error_p99_us']:.0f} µs",
-                flush=True,
-            )
+        channel.close()
+        single = robots is not None and len(robots) == 1
+        for line in channel.report(single):
+            print(line, flush=True)
         session.close()
     return 0

@@ -6,6 +6,10 @@ a condition until shortly before the earliest target, then yields the CPU in a
 short spin until the target: a condition wait alone overshoots by 100-200 µs
 here. A message scheduled earlier than the current earliest wakes it. No thread
 or timer is made per message.
+
+Under load (a channel serving many robots releases a message every few tens of
+µs) the thread takes every message already due in one turn of the lock, so the
+lock and the GIL change hands once per batch, not once per message.
 """
 
 from __future__ import annotations
@@ -16,46 +20,70 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+
+import numpy as np
 
 
-@dataclass
 class ReleaseStats:
-    """Realized minus target release time of released messages (s)."""
+    """Realized minus target release time of released messages (s), over the whole run.
 
-    released: int = 0
-    late: int = 0
-    #: Errors of the most recent releases, for medians (bounded ring).
-    errors_s: list[float] = field(default_factory=list)
-    max_error_s: float = 0.0
+    Errors are kept as a histogram of :data:`BIN_S` bins up to :data:`RANGE_S`
+    (larger ones in one overflow bin), so recording costs the same whatever the
+    rate and percentiles cover every release, not only the recent ones.
+    """
 
     #: A release later than this after its target counts as late (s).
     LATE_S = 1e-3
-    _KEEP = 20000
+    #: Histogram resolution and range (s).
+    BIN_S = 1e-6
+    RANGE_S = 20e-3
 
-    def __post_init__(self) -> None:
+    def __init__(self) -> None:
+        self.released = 0
+        self.late = 0
+        self.max_error_s = 0.0
+        self._nbins = round(self.RANGE_S / self.BIN_S)
+        # A numpy array, so that percentiles (every second, for every link) cost
+        # microseconds, not a conversion that would hold the GIL for a millisecond.
+        self._hist = np.zeros(self._nbins + 1, dtype=np.int64)
         # Released from the timer thread and, for messages due at once, from
         # the receiving threads.
         self._lock = threading.Lock()
 
     def record(self, error_s: float) -> None:
         """Record one release that happened ``error_s`` after its target."""
+        i = min(max(int(error_s / self.BIN_S), 0), self._nbins)
         with self._lock:
-            self._record(error_s)
+            self.released += 1
+            self._hist[i] += 1
+            if error_s > self.LATE_S:
+                self.late += 1
+            if error_s > self.max_error_s:
+                self.max_error_s = error_s
 
-    def _record(self, error_s: float) -> None:
-        self.released += 1
-        if error_s > self.LATE_S:
-            self.late += 1
-        if error_s > self.max_error_s:
-            self.max_error_s = error_s
-        if len(self.errors_s) >= self._KEEP:
-            del self.errors_s[: self._KEEP // 2]
-        self.errors_s.append(error_s)
+    def percentiles_s(self, qs: tuple[float, ...]) -> tuple[float, ...]:
+        """Release-error percentiles (``qs`` in [0, 100]) of every release so far (s),
+        to the bin's resolution; 0 before the first release."""
+        with self._lock:
+            hist = self._hist.copy()
+            top = self.max_error_s
+        n = int(hist.sum())
+        if n == 0:
+            return tuple(0.0 for _ in qs)
+        cum = np.cumsum(hist)
+        out = []
+        for q in qs:
+            i = int(np.searchsorted(cum, max(1, math.ceil(q / 100.0 * n))))
+            out.append(top if i >= self._nbins else min((i + 0.5) * self.BIN_S, top))
+        return tuple(out)
 
 
 #: The last stretch before a target (s) is waited by yielding, not by sleeping.
 SPIN_S = 300e-6
+#: Most messages released in one turn of the lock.
+MAX_BATCH = 256
+
+_Entry = tuple[float, int, int, Callable[[], None], ReleaseStats | None]
 
 
 class Scheduler:
@@ -67,7 +95,7 @@ class Scheduler:
     """
 
     def __init__(self, name: str = "release") -> None:
-        self._heap: list[tuple[float, int, int, Callable[[], None], ReleaseStats | None]] = []
+        self._heap: list[_Entry] = []
         self._cond = threading.Condition()
         self._counter = itertools.count()
         self._stopping = False
@@ -109,27 +137,35 @@ class Scheduler:
         with self._cond:
             return not self._heap or self._heap[0][0] > now
 
+    def _take_due(self) -> list[_Entry] | None:
+        """Wait until something is due and pop it (with whatever else is due); ``None``
+        once closed."""
+        heap = self._heap
+        with self._cond:
+            while True:
+                if self._stopping:
+                    return None
+                now = time.monotonic()
+                wait = heap[0][0] - now if heap else math.inf
+                if wait <= 0.0:
+                    due = [heapq.heappop(heap)]
+                    while heap and heap[0][0] <= now and len(due) < MAX_BATCH:
+                        due.append(heapq.heappop(heap))
+                    return due
+                if wait > SPIN_S:
+                    self._cond.wait(None if wait == math.inf else wait - SPIN_S)
+                    continue
+                # Spin for the last stretch, releasing the lock (and the GIL)
+                # each turn so receivers can still schedule.
+                self._cond.release()
+                try:
+                    time.sleep(0)
+                finally:
+                    self._cond.acquire()
+
     def _run(self) -> None:
-        while True:
-            with self._cond:
-                while True:
-                    if self._stopping:
-                        return
-                    now = time.monotonic()
-                    wait = self._heap[0][0] - now if self._heap else math.inf
-                    if wait <= 0.0:
-                        target, _, _, release, stats = heapq.heappop(self._heap)
-                        break
-                    if wait > SPIN_S:
-                        self._cond.wait(None if wait == math.inf else wait - SPIN_S)
-                        continue
-                    # Spin for the last stretch, releasing the lock (and the GIL)
-                    # each turn so receivers can still schedule.
-                    self._cond.release()
-                    try:
-                        time.sleep(0)
-                    finally:
-                        self._cond.acquire()
-            release()
-            if stats is not None:
-                stats.record(time.monotonic() - target)
+        while (due := self._take_due()) is not None:
+            for target, _, _, release, stats in due:
+                release()
+                if stats is not None:
+                    stats.record(time.monotonic() - target)

@@ -1,5 +1,6 @@
 """The channel: delay models match their parameters, impairments their rates, the
-real process releases at the configured delays and refuses bad reconfigurations."""
+real process releases at the configured delays and refuses bad reconfigurations,
+and one process serves many robots, each with its own keys, models and counters."""
 
 from __future__ import annotations
 
@@ -18,10 +19,11 @@ import zenoh
 from conftest import start, write_config, zenoh_client
 from scipy import stats
 
+from channel.__main__ import robot_ids
 from channel.delays import DELAY_MODELS, DelayModel, TraceDelay, make_delay
 from channel.impairments import make_loss
-from channel.node import Impairer
-from tp_common.config import LinkConfig, parse_config
+from channel.node import Impairer, link_rngs
+from tp_common.config import ConfigError, LinkConfig, parse_config
 
 N_SAMPLES = 20000
 
@@ -90,6 +92,15 @@ def test_trace_replays_in_order_or_sampled(tmp_path: Path) -> None:
     bad.write_text("delay_s\n0.1\nabc\n")
     with pytest.raises(ValueError, match="row 3"):
         TraceDelay.from_csv(str(bad))
+
+
+def test_models_that_would_hold_messages_forever_are_refused() -> None:
+    for args in (("constant", 1e308), ("gamma", 1e-300, 1e300), ("lognormal", 1e-300, 1e300),
+                 ("pareto", 0.1, 1e300), ("gaussian", 0.1, 1e5)):  # fmt: skip
+        with pytest.raises(ValueError):
+            make_delay(*args)  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        make_delay("gamma", shape=1e-300, scale_s=1e300)
 
 
 def test_every_registered_model_is_tested() -> None:
@@ -236,6 +247,17 @@ def test_real_channel_delays_reconfigures_and_refuses_bad_requests(
         assert not ok
         ok, text = _query(session, cfg_key, json.dumps({"sideways": {}}))
         assert not ok and "sideways" in text
+        # Values the loader does not expect (a list as a model name, a delay that
+        # would hold messages forever, nesting deeper than the parser's stack).
+        for bad in (
+            {"downlink": {"delay": {"model": ["gamma"]}}},
+            {"downlink": {"delay": {"model": "constant", "mean_s": 1e308}}},
+            {"downlink": {"delay": {"mean_steps": 1e308}}},
+        ):
+            ok, text = _query(session, cfg_key, json.dumps(bad))
+            assert not ok, bad
+        ok, text = _query(session, cfg_key, '{"downlink": ' + "[" * 20_000 + "]" * 20_000 + "}")
+        assert not ok and "nested" in text
         ok, text = _query(session, cfg_key)
         assert json.loads(text)["downlink"]["delay"]["std_s"] == 0.01
 
@@ -256,3 +278,111 @@ def test_real_channel_delays_reconfigures_and_refuses_bad_requests(
     out, err = channel.communicate(timeout=20)
     assert channel.returncode == 0, err
     assert "downlink: received 3200, forwarded 3200, lost 0" in out
+
+
+# -- many robots through one process -------------------------------------------------
+
+
+def test_robot_streams_depend_only_on_the_seed_and_the_robot() -> None:
+    def draws(seed: int, robot: str) -> list[float]:
+        rngs = link_rngs(seed, robot)
+        return [float(rngs[d].random()) for d in ("downlink", "uplink") for _ in range(3)]
+
+    assert draws(7, "robot1") == draws(7, "robot1")
+    assert draws(7, "robot1") != draws(7, "robot2")
+    assert draws(7, "robot1") != draws(8, "robot1")
+    down, up = draws(7, "robot1")[:3], draws(7, "robot1")[3:]
+    assert down != up
+
+
+def test_robots_flag() -> None:
+    assert robot_ids(None) == ()
+    assert robot_ids(["r1,r2", "r3", "r1"]) == ("r1", "r2", "r3")
+    assert robot_ids(["*"]) is None
+    for bad in (["r1,*"], ["a/b"], ["r1,,r2"], ["x$y"]):
+        with pytest.raises(ConfigError, match="--robots"):
+            robot_ids(bad)
+
+
+def _stats_by_robot(session: zenoh.Session, robots: list[str]) -> dict[str, dict]:
+    """The next ``channel/stats`` message of each robot."""
+    got: dict[str, dict] = {}
+
+    def on(s: zenoh.Sample) -> None:
+        got[str(s.key_expr).split("/")[1]] = msgpack.unpackb(s.payload.to_bytes())
+
+    sub = session.declare_subscriber("tp/*/channel/stats", on)
+    deadline = time.monotonic() + 5
+    while set(got) < set(robots) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    sub.undeclare()
+    return got
+
+
+@pytest.mark.parametrize("robots_flag", ["robot1,robot2,robot3", "*"])
+def test_one_channel_serves_many_robots_each_with_its_own_keys_models_and_counters(
+    tmp_path: Path, endpoint: str, procs: list[subprocess.Popen[str]], robots_flag: str
+) -> None:
+    robots = ["robot1", "robot2", "robot3"]
+    cfg = write_config(
+        tmp_path / "ch.toml",
+        f'[zenoh]\nendpoint = "{endpoint}"\n'
+        '[channel.downlink.delay]\nmodel = "constant"\nmean_s = 0.02\n'
+        '[channel.uplink.delay]\nmodel = "constant"\nmean_s = 0.01\n',
+    )
+    channel = start("channel", "--config", str(cfg), "--robots", robots_flag)
+    procs.append(channel)
+    session = zenoh_client(endpoint)
+    try:
+        # robot2's downlink is reconfigured alone; with '*' the query itself
+        # makes the channel serve robot2.
+        deadline = time.monotonic() + 20
+        while True:
+            try:
+                ok, text = _query(
+                    session, "tp/robot2/channel/config",
+                    json.dumps({"downlink": {"delay": {"model": "constant", "mean_s": 0.06}}}),
+                )  # fmt: skip
+                break
+            except AssertionError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        assert ok, text
+        down = {r: Receiver(session, f"tp/{r}/operator/in/pose") for r in robots}
+        up = {r: Receiver(session, f"tp/{r}/remote/in/cmd_vel") for r in robots}
+        # Nothing of a robot reaches another's keys.
+        other = Receiver(session, "tp/robot9/**")
+        threads = [
+            threading.Thread(target=_publish, args=(session, f"tp/{r}/{key}", 500, 500.0))
+            for r in robots
+            for key in ("remote/out/pose", "operator/out/cmd_vel")
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        time.sleep(0.3)
+        for r in robots:
+            assert sorted(down[r].seqs) == list(range(500)), r
+            assert sorted(up[r].seqs) == list(range(500)), r
+            want = 0.06 if r == "robot2" else 0.02
+            assert want <= float(np.median(down[r].delays)) <= want + 0.003, r
+            assert 0.01 <= float(np.median(up[r].delays)) <= 0.013, r
+        assert not other.seqs
+        ok, text = _query(session, "tp/robot1/channel/config")
+        assert json.loads(text)["downlink"]["delay"]["mean_s"] == 0.02
+        stats = _stats_by_robot(session, robots)
+        for r in robots:
+            assert stats[r]["downlink"]["forwarded"] == 500
+            assert stats[r]["uplink"]["received"] == 500
+        assert stats["robot2"]["config"]["updates"] == 1
+        assert stats["robot1"]["config"]["updates"] == 0
+    finally:
+        session.close()
+    channel.send_signal(signal.SIGINT)
+    out, err = channel.communicate(timeout=20)
+    assert channel.returncode == 0, err
+    for r in robots:
+        assert f"tp-channel: {r} downlink: received 500, forwarded 500, lost 0" in out
+        assert f"tp-channel: {r} uplink: received 500, forwarded 500, lost 0" in out
