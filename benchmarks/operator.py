@@ -61,8 +61,9 @@ class FakeRobot:
     """A unicycle that applies the operator's commands ``DELAY_S`` late and
     publishes its pose ``DELAY_S`` late, at 500 Hz, from a thread."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys) -> None:
+    def __init__(self, session: zenoh.Session, keys: Keys, truth: bool = True) -> None:
         self._keys = keys
+        self._with_truth = truth
         self._lock = threading.Lock()
         self._cmds: list[tuple[int, int, float, float]] = []
         self._sub = session.declare_subscriber(keys.out("operator", "cmd_vel"), self._on_cmd)
@@ -104,7 +105,8 @@ class FakeRobot:
             yaw = math.remainder(yaw + w * dt, 2 * math.pi)
             step += 1
             history.append((step, now, x, y, yaw, cmd_seq))
-            self._truth.put(encode_pose(Pose(step, now, step, x, y, yaw, cmd_seq)))
+            if self._with_truth:
+                self._truth.put(encode_pose(Pose(step, now, step, x, y, yaw, cmd_seq)))
             # The pose taken DELAY_S ago arrives now.
             lag = round(DELAY_S * RATE_HZ)
             if len(history) > lag:

@@ -214,7 +214,7 @@ class _NewestMeasurement(EstimatorBase):
 
     def _take_newest(self, lags: list[int]) -> int | None:
         """Index of the newest of ``lags`` if it is newer than any used; records it."""
-        i = int(np.argmin(lags))
+        i = min(range(len(lags)), key=lags.__getitem__)
         t = self._tick - lags[i]
         if t <= self._newest:
             return None

@@ -484,8 +484,10 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
                 display.event(t_s, "feedback back", "INFO")
             # -- command ---------------------------------------------------------------
             commanding = not link.robot_gone and not source.done
-            control_pose = timeline.landing(ctl.x) if (
-                commanding and source.name == "waypoints") else ctl.x  # fmt: skip
+            # Only a closed-loop source steers on a pose (the one its command lands at).
+            control_pose = (
+                timeline.landing(ctl.x) if commanding and source.name == "waypoints" else x0
+            )
             v, w = source.next(control_pose) if commanding else (0.0, 0.0)
             cmd_seq, stamp = send(v, w)
             commands.append((v, w))
