@@ -249,6 +249,7 @@ class CommandProbe:
     def __init__(self, session: zenoh.Session) -> None:
         self.cmds: list[tuple[float, float, float]] = []
         self.truth: list[Pose] = []
+        self.truth_t: list[float] = []
         self._lock = threading.Lock()
         self._subs = [
             session.declare_subscriber("tp/robot1/operator/out/cmd_vel", self._on_cmd),
@@ -264,6 +265,11 @@ class CommandProbe:
         p = decode_pose(s.payload.to_bytes())
         with self._lock:
             self.truth.append(p)
+            self.truth_t.append(time.monotonic())
+
+    def truth_since(self, t0: float) -> list[Pose]:
+        with self._lock:
+            return [p for t, p in zip(self.truth_t, self.truth, strict=True) if t >= t0]
 
     def commands_between(self, t0: float, t1: float) -> list[tuple[float, float]]:
         with self._lock:
@@ -272,6 +278,13 @@ class CommandProbe:
     def last_truth(self) -> Pose:
         with self._lock:
             return self.truth[-1]
+
+
+def _travelled(poses: list[Pose]) -> float:
+    """Largest distance (m) from the first of ``poses``."""
+    if not poses:
+        return 0.0
+    return max(math.hypot(p.x - poses[0].x, p.y - poses[0].y) for p in poses)
 
 
 class LineWatcher:
@@ -352,7 +365,7 @@ def test_faults_feedback_lost_and_robot_gone(
         procs.append(remote2)
         t_back = log.wait_for("the robot is back", time.monotonic(), 60)
         deadline = time.monotonic() + 10
-        while probe.last_truth().x < 0.05:  # the new robot drives
+        while _travelled(probe.truth_since(t_back)) < 0.05:  # the new robot drives on
             assert time.monotonic() < deadline, probe.last_truth()
             time.sleep(0.1)
         moving = probe.commands_between(t_back, time.monotonic())
