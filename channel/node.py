@@ -248,6 +248,15 @@ class Link:
             self._publishers.clear()
 
 
+def _names_trace_file(request: object) -> bool:
+    """Whether a reconfiguration request names ``trace_file`` anywhere in it."""
+    if isinstance(request, dict):
+        return "trace_file" in request or any(_names_trace_file(v) for v in request.values())
+    if isinstance(request, list):
+        return any(_names_trace_file(v) for v in request)
+    return False
+
+
 class ConfigService:
     """One robot's ``channel/config`` requests: read or replace its links' models.
 
@@ -279,6 +288,10 @@ class ConfigService:
             unknown = set(request) - set(self._links)
             if unknown:
                 raise ValueError(f"unknown direction(s): {', '.join(sorted(unknown))}")
+            if _names_trace_file(request):
+                # A request comes from the network; a file path in it would let
+                # anyone who may query make the channel read any file on its host.
+                raise ValueError("trace_file can be set only in the channel's own config file")
             with self._lock:
                 new = with_channel_update(self._cfg, request)
                 self._cfg = new

@@ -256,6 +256,11 @@ def test_real_channel_delays_reconfigures_and_refuses_bad_requests(
         ):
             ok, text = _query(session, cfg_key, json.dumps(bad))
             assert not ok, bad
+        # A file path from the network would let a querier make the channel read
+        # any file on its host: trace files are for the channel's own config.
+        trace = {"downlink": {"delay": {"model": "trace", "trace_file": "/etc/passwd"}}}
+        ok, text = _query(session, cfg_key, json.dumps(trace))
+        assert not ok and "trace_file" in text
         ok, text = _query(session, cfg_key, '{"downlink": ' + "[" * 20_000 + "]" * 20_000 + "}")
         assert not ok and "nested" in text
         ok, text = _query(session, cfg_key)

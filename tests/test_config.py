@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -91,3 +92,13 @@ def test_bad_config_exits_2_with_one_line(tmp_path: Path, script: str) -> None:
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
     assert "channel.downlink.delay.std_s" in lines[0] and "-1.0" in lines[0]
+
+
+def test_a_model_that_is_not_a_name_or_numbers_that_overflow_are_config_errors() -> None:
+    for delay, key in (
+        ({"model": ["gamma"]}, "channel.downlink.delay.model"),
+        ({"model": "gamma", "mean_steps": 10**400, "std_steps": 1}, "mean_steps"),
+        ({"model": "gamma", "mean_steps": 1e308, "std_steps": 1e308}, "channel.downlink.delay"),
+    ):
+        with pytest.raises(ConfigError, match=re.escape(key)):
+            parse_config({"channel": {"downlink": {"delay": delay}}})

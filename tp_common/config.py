@@ -539,6 +539,8 @@ def _build(cls: Any, table: dict[str, Any], path: str) -> Any:
             validate()
         except _FieldError as exc:
             raise ConfigError(f"{path}.{exc.name}", getattr(obj, exc.name), exc.reason) from None
+        except ArithmeticError as exc:  # a model's parameters overflow its formulas
+            raise ConfigError(path, table, f"out of range ({exc})") from None
     return obj
 
 
@@ -573,7 +575,7 @@ def _prepare_user_delays(user: dict[str, Any], default: dict[str, Any]) -> None:
                     f"give {stem}_s or {stem}_steps, not both",
                 )
         if "model" in table:
-            if table["model"] not in DELAY_MODELS:
+            if not isinstance(table["model"], str) or table["model"] not in DELAY_MODELS:
                 raise ConfigError(
                     f"channel.{direction}.delay.model",
                     table["model"],
@@ -597,6 +599,12 @@ def _steps_to_seconds(raw: dict[str, Any]) -> None:
             steps = table.pop(steps_key)
             if isinstance(steps, bool) or not isinstance(steps, int | float):
                 raise ConfigError(key, steps, "must be a number")
+            try:
+                finite = math.isfinite(float(steps))
+            except OverflowError:
+                finite = False
+            if not finite:
+                raise ConfigError(key, steps, "must be finite")
             if isinstance(rate, bool) or not isinstance(rate, int | float) or rate <= 0:
                 raise ConfigError("remote.rate_hz", rate, "must be > 0 to convert steps")
             table[f"{stem}_s"] = float(steps) / float(rate)
