@@ -14,9 +14,10 @@ def _args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--viewer",
         default="none",
-        metavar="none|spawn|URL",
-        help="also stream the display live: spawn a rerun viewer, or connect to one at a "
-        "gRPC URL such as rerun+http://127.0.0.1:9876/proxy (default: file only)",
+        metavar="none|spawn|web|URL",
+        help="also stream the display live: spawn a rerun viewer, serve the web viewer "
+        "(its address is printed), or connect to a viewer at a gRPC URL such as "
+        "rerun+http://127.0.0.1:9876/proxy (default: the .rrd file only)",
     )
 
 
