@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from _proc import cpu_s, descendants, free_port, machine_s
+from _proc import cpu_s, descendants, free_port
 
 from tp_common.wire import (
     CameraFrame,
@@ -185,10 +185,10 @@ def run_once(tmp: Path, run: str, duration_s: float) -> dict[str, float]:
         time.sleep(WARMUP_S)
         pids = [proc.pid, *descendants(proc.pid)]
         cpu0 = {p: cpu_s(p) for p in pids}
-        m0, t0 = machine_s()[0], time.monotonic()
+        t0 = time.monotonic()
         time.sleep(duration_s)
         cpu1 = {p: cpu_s(p) for p in pids}
-        m1, wall = machine_s()[0], time.monotonic() - t0
+        wall = time.monotonic() - t0
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:
@@ -206,7 +206,6 @@ def run_once(tmp: Path, run: str, duration_s: float) -> dict[str, float]:
     return {
         "cpu_main_pct": (cpu1[proc.pid] - cpu0[proc.pid]) / wall * 100.0,
         "cpu_children_pct": children / wall * 100.0,
-        "machine_busy_pct_of_2_cores": (m1 - m0) / wall * 50.0,
         "latency_p50_ms": lat["p50"],
         "latency_p99_ms": lat["p99"],
         "deadline_misses": metrics["loop"]["deadline_misses"],
@@ -229,7 +228,6 @@ def main() -> int:
             f"{r['cpu_children_pct']:.1f} % of one core; pose->estimate latency "
             f"p50 {r['latency_p50_ms']:.3f} ms, p99 {r['latency_p99_ms']:.3f} ms; "
             f"deadline misses {r['deadline_misses']}, ticks caught up {r['ticks_caught_up']}; "
-            f"machine busy {r['machine_busy_pct_of_2_cores']:.0f} % of 2 cores; "
             f"CPU {r['cpu_main_pct'] / max(base['cpu_main_pct'], 1e-9):.2f}x baseline"
         )
     target = results["asekf"]
