@@ -52,6 +52,8 @@ from tp_common.wire import (
 
 log = logging.getLogger("tp-remote")
 
+#: How far behind the wall clock the simulation catches up rather than skip (s).
+CATCH_UP_S = 0.25
 #: A contact with an obstacle that has not been touched for this long is a new collision (s).
 COLLISION_QUIET_S = 0.5
 #: How often contacts are looked at (Hz). At the robot's speeds (<= 0.5 m/s) a
@@ -185,7 +187,11 @@ def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int
         # and short inside the loop.
         gc.collect()
         gc.freeze()
-        loop = RateLoop(rc.rate_hz)
+        # Simulated time keeps up with the wall clock through stalls of up to
+        # CATCH_UP_S (the steps missed run back to back), so a starved machine
+        # does not slow the robot's world down; each step's stamp is the time it
+        # was due, not when a late step ran.
+        loop = RateLoop(rc.rate_hz, resync_periods=max(10, round(CATCH_UP_S * rc.rate_hz)))
         cpu_mark, wall_mark = time.process_time(), time.monotonic()
         step = 0
         clock = time.perf_counter_ns
@@ -197,7 +203,7 @@ def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int
             t1 = clock()
 
             x, y, yaw = sim.pose()
-            stamp = time.time_ns()
+            stamp = time.time_ns() - (0 if sim_time else int(loop.lateness_s() * 1e9))
             truth_pub.put(encode_pose(Pose(step, stamp, step, x, y, yaw, motor.cmd_seq)))
             nx, ny, nyaw = pose_noise.next()
             myaw = math.remainder(yaw + nyaw, 2 * math.pi)

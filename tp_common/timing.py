@@ -11,20 +11,26 @@ class RateLoop:
     """Paces a loop at ``rate_hz`` on absolute deadlines and records its timing.
 
     Call :meth:`wait` at the end of each iteration. A period longer than two
-    nominal periods counts as a deadline miss. When the loop falls far behind
-    (the machine stalled) it resynchronises instead of sprinting to catch up.
+    nominal periods counts as a deadline miss. A loop a little behind runs its
+    periods back to back until it has caught up; one more than
+    ``resync_periods`` behind (the machine stalled) resynchronises instead.
 
     Parameters
     ----------
     rate_hz : loop rate (Hz).
     keep : how many recent period errors are kept for percentiles.
+    resync_periods : how far behind (periods) the loop may catch up before it
+        resynchronises (default :data:`RESYNC_PERIODS`).
     """
 
     #: Behind by more than this many periods: resynchronise.
     RESYNC_PERIODS = 10
 
-    def __init__(self, rate_hz: float, keep: int = 50000) -> None:
+    def __init__(
+        self, rate_hz: float, keep: int = 50000, resync_periods: int | None = None
+    ) -> None:
         self.period_s = 1.0 / rate_hz
+        self._resync = self.RESYNC_PERIODS if resync_periods is None else resync_periods
         self.iterations = 0
         self.deadline_misses = 0
         self.resyncs = 0
@@ -38,6 +44,10 @@ class RateLoop:
         """Count ``periods`` the caller could not keep up with (and accounted for
         itself, on its own deadlines)."""
         self.skipped += periods
+
+    def lateness_s(self) -> float:
+        """How far past its scheduled start the current period is running (s, >= 0)."""
+        return max(0.0, time.monotonic() - (self._next - self.period_s))
 
     def record(self) -> float:
         """Record the period just ended without sleeping (for a caller that paces
@@ -60,7 +70,7 @@ class RateLoop:
             time.sleep(sleep)
         now = self.record()
         self._next += self.period_s
-        if now - self._next > self.RESYNC_PERIODS * self.period_s:
+        if now - self._next > self._resync * self.period_s:
             self._next = now + self.period_s
             self.resyncs += 1
 
