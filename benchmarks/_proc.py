@@ -1,5 +1,5 @@
-"""What the benchmarks measure of real processes: CPU time from ``/proc``, a
-process's descendants, and free loopback ports."""
+"""What the benchmarks share: CPU time of real processes from ``/proc``, a
+process's descendants, free loopback ports and a peer Zenoh session."""
 
 from __future__ import annotations
 
@@ -52,3 +52,20 @@ def descendants(pid: int) -> list[int]:
             out.append(child)
             todo.append(child)
     return out
+
+
+def peer_session(endpoint: str):  # type: ignore[no-untyped-def]
+    """A Zenoh peer session joined to the run at ``endpoint`` (multicast off).
+
+    Zenoh is imported here: the benchmarks' worker processes import this module
+    before they need it."""
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return zenoh.open(conf)

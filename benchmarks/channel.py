@@ -24,7 +24,6 @@ import json
 import multiprocessing as mp
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,6 +33,10 @@ from pathlib import Path
 # Run from anywhere without this folder shadowing a package.
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # for _proc alone
+from _proc import free_port, peer_session
+
+sys.path.pop(0)
 
 import msgpack
 import numpy as np
@@ -41,20 +44,9 @@ import numpy as np
 NS = "tp/robot1"
 
 
-def _session(endpoint: str):  # type: ignore[no-untyped-def]
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
-
-
 def subscriber(endpoint: str, keys: list[str], ready: object, done: object, out: object) -> None:
     """Record (key, seq, latency s) of every message on ``keys`` until ``done``."""
-    s = _session(endpoint)
+    s = peer_session(endpoint)
     rows: dict[str, list[tuple[int, float]]] = {k: [] for k in keys}
 
     def make(k: str):  # type: ignore[no-untyped-def]
@@ -87,7 +79,7 @@ def subscriber(endpoint: str, keys: list[str], ready: object, done: object, out:
 
 def publisher(endpoint: str, keys: list[str], n: int, rate_hz: float, go: object) -> None:
     """Publish ``n`` stamped messages on every key of ``keys`` at ``rate_hz``."""
-    s = _session(endpoint)
+    s = peer_session(endpoint)
     pubs = [s.declare_publisher(k) for k in keys]
     while not go.wait(0.01):  # type: ignore[attr-defined]
         for p in pubs:  # warm-up until every path is up (seq -1 is not recorded)
@@ -104,12 +96,6 @@ def publisher(endpoint: str, keys: list[str], n: int, rate_hz: float, go: object
         time.sleep(max(0.0, t - time.monotonic()))
     time.sleep(0.3)
     s.close()
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def _start_channel(tmp: Path, endpoint: str, downlink: str, uplink: str) -> subprocess.Popen[str]:
@@ -185,7 +171,7 @@ def main() -> None:
     report: dict[str, object] = {}
 
     # 1. Zero-delay overhead against the direct hop, 500 Hz each way.
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     ch = _start_channel(
         tmp, endpoint, 'model = "constant"\nmean_s = 0.0', 'model = "constant"\nmean_s = 0.0'
     )
@@ -222,7 +208,7 @@ def main() -> None:
         ("gaussian(100 ms, 10 ms)", 'model = "gaussian"\nmean_s = 0.1\nstd_s = 0.01',
          make_delay("gaussian", 0.1, 0.01)),
     ):  # fmt: skip
-        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
         ch = _start_channel(tmp, endpoint, spec, 'model = "constant"\nmean_s = 0.0')
         rows = _run(endpoint, [down], [f"{NS}/operator/in/pose"], n, 2000.0)
         chs = _stop_channel(ch)
@@ -241,7 +227,7 @@ def main() -> None:
     thr = {}
     best = 0
     for rate in (5000, 10000, 20000, 30000, 40000):
-        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
         ch = _start_channel(
             tmp, endpoint, 'model = "constant"\nmean_s = 0.01', 'model = "constant"\nmean_s = 0.0'
         )

@@ -44,7 +44,6 @@ import json
 import multiprocessing as mp
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -56,6 +55,10 @@ from typing import Any
 # Run from anywhere without this folder shadowing a package.
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # for _proc alone
+from _proc import free_port, peer_session
+
+sys.path.pop(0)
 
 import msgpack
 import numpy as np
@@ -74,17 +77,6 @@ DRAIN_S = 1.0
 
 def _robots(n: int) -> list[str]:
     return [f"robot{i + 1}" for i in range(n)]
-
-
-def _session(endpoint: str):  # type: ignore[no-untyped-def]
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
 
 
 def _encoder(topic: str, robot_index: int):  # type: ignore[no-untyped-def]
@@ -122,7 +114,7 @@ def site(
     """
     import zenoh
 
-    s = _session(endpoint)
+    s = peer_session(endpoint)
     direction = "downlink" if role == "remote" else "uplink"
     expected = [t for d, ts in TOPICS.items() if d != direction for t in ts]
     recv: dict[tuple[str, str], tuple[array, array]] = {}
@@ -194,7 +186,7 @@ def site(
 def _set_loss(endpoint: str, robots: list[str]) -> None:
     """Switch every robot's downlink to the configured Bernoulli loss."""
     request = json.dumps({"downlink": {"loss": {"model": "bernoulli", "prob": DOWNLINK_LOSS}}})
-    s = _session(endpoint)
+    s = peer_session(endpoint)
     try:
         for robot in robots:
             replies = list(s.get(f"{NS}/{robot}/channel/config", payload=request, timeout=10.0))
@@ -202,12 +194,6 @@ def _set_loss(endpoint: str, robots: list[str]) -> None:
                 raise RuntimeError(f"{robot}: the channel refused the loss model")
     finally:
         s.close()
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def _config(tmp: Path, endpoint: str) -> Path:
@@ -280,7 +266,7 @@ def _stats(x: np.ndarray) -> dict[str, float]:
 def run(n_robots: int, duration_s: float, source: str, tmp: Path) -> dict[str, Any]:
     """One measurement: ``n_robots`` through one channel for ``duration_s``."""
     robots = _robots(n_robots)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = _config(tmp, endpoint)
     channel = subprocess.Popen(
         [sys.executable, "-m", "channel", "--config", str(cfg), "--robots", ",".join(robots)],

@@ -37,9 +37,17 @@ import threading
 import time
 from pathlib import Path
 
+# Run from anywhere without this folder shadowing a package (channel, estimator)
+# or the standard library (operator); the folder is on the path only for _proc.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path.pop(0)
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # for _proc alone
+from _proc import cpu_s, descendants, free_port
+
+sys.path.pop(0)
+
 import numpy as np
 import zenoh
-from _proc import cpu_s, descendants, free_port
 
 from tp_common.wire import (
     CameraFrame,

@@ -36,13 +36,21 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import msgpack
-import numpy as np
-import zenoh
+# Run from anywhere without this folder shadowing a package (channel, estimator)
+# or the standard library (operator); the folder is on the path only for _proc.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path.pop(0)
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # for _proc alone
 from _proc import cpu_s as _cpu_s
 from _proc import descendants as _descendants
 from _proc import free_port as _free_port
 from _proc import machine_s as _machine_s
+
+sys.path.pop(0)
+
+import msgpack
+import numpy as np
+import zenoh
 
 #: Time given to the robot to start and settle before the window opens (s).
 WARMUP_S = 3.0
