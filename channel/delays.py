@@ -64,11 +64,25 @@ class ConstantDelay(DelayModel):
 
 
 @dataclass(frozen=True)
-class GammaDelay(DelayModel):
-    """Gamma-distributed delay given by its mean and standard deviation (s)."""
+class _ByMoments(DelayModel):
+    """A delay model given by its mean and standard deviation (s)."""
 
     mean: float
     std: float
+
+    @property
+    def mean_s(self) -> float:
+        return self.mean
+
+    @property
+    def std_s(self) -> float:
+        return self.std
+
+
+@dataclass(frozen=True)
+class GammaDelay(_ByMoments):
+    """Gamma-distributed delay given by its mean and standard deviation (s)."""
+
     name: ClassVar[str] = "gamma"
 
     @property
@@ -87,17 +101,9 @@ class GammaDelay(DelayModel):
     def cdf(self, t_s: np.ndarray) -> np.ndarray:
         return np.asarray(stats.gamma.cdf(t_s, self.shape, scale=self.scale_s), dtype=float)
 
-    @property
-    def mean_s(self) -> float:
-        return self.mean
-
-    @property
-    def std_s(self) -> float:
-        return self.std
-
 
 @dataclass(frozen=True)
-class GaussianDelay(DelayModel):
+class GaussianDelay(_ByMoments):
     """Gaussian delay N(mean, std^2) truncated at 0 by resampling.
 
     A draw below zero is thrown away and drawn again, so the distribution is the
@@ -105,8 +111,6 @@ class GaussianDelay(DelayModel):
     zero delay, which no network shows).
     """
 
-    mean: float
-    std: float
     name: ClassVar[str] = "gaussian"
 
     def sample(self, rng: np.random.Generator) -> float:
@@ -162,11 +166,9 @@ class UniformDelay(DelayModel):
 
 
 @dataclass(frozen=True)
-class LognormalDelay(DelayModel):
+class LognormalDelay(_ByMoments):
     """Log-normal delay given by its mean and standard deviation (s)."""
 
-    mean: float
-    std: float
     name: ClassVar[str] = "lognormal"
 
     @property
@@ -185,17 +187,9 @@ class LognormalDelay(DelayModel):
     def cdf(self, t_s: np.ndarray) -> np.ndarray:
         return np.asarray(stats.lognorm.cdf(t_s, self.sigma, scale=math.exp(self.mu)), dtype=float)
 
-    @property
-    def mean_s(self) -> float:
-        return self.mean
-
-    @property
-    def std_s(self) -> float:
-        return self.std
-
 
 @dataclass(frozen=True)
-class ParetoDelay(DelayModel):
+class ParetoDelay(_ByMoments):
     """Pareto (type I) delay given by its mean and standard deviation (s).
 
     The heavy tail of netem's ``pareto`` distribution: shape
@@ -203,8 +197,6 @@ class ParetoDelay(DelayModel):
     minimum ``x_m = mean (alpha - 1) / alpha``.
     """
 
-    mean: float
-    std: float
     name: ClassVar[str] = "pareto"
 
     @property
@@ -225,14 +217,6 @@ class ParetoDelay(DelayModel):
         with np.errstate(divide="ignore"):
             out = 1.0 - (self.x_m / np.maximum(t, self.x_m)) ** self.alpha
         return np.where(t < self.x_m, 0.0, out)
-
-    @property
-    def mean_s(self) -> float:
-        return self.mean
-
-    @property
-    def std_s(self) -> float:
-        return self.std
 
 
 class TraceDelay(DelayModel):

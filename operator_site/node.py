@@ -33,6 +33,7 @@ import secrets
 import threading
 import time
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,8 +76,8 @@ SEQ_RING = 4096
 #: (so that late poses of a reordering link have arrived).
 LOSS_WINDOW_S = 1.0
 LOSS_LAG_S = 0.5
-#: Pose-to-estimate latencies kept for the percentiles.
-LATENCY_KEEP = 100_000
+#: Recent samples (latencies, realised delays) kept for the percentiles at exit.
+SAMPLES_KEPT = 100_000
 #: Scheduling delay of this loop the estimators' horizon allows for (s): a pose
 #: fused this much later than it arrived is still used.
 LOOP_JITTER_S = 0.05
@@ -266,8 +267,8 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _percentiles(values: list[float] | np.ndarray, scale: float = 1.0) -> dict[str, float]:
-    a = np.asarray(values, dtype=float) * scale
+def _percentiles(values: Iterable[float], scale: float = 1.0) -> dict[str, float]:
+    a = np.fromiter(values, dtype=float) * scale
     if a.size == 0:
         return {"n": 0, "mean": math.nan, "p50": math.nan, "p99": math.nan, "max": math.nan}
     return {
@@ -313,8 +314,8 @@ class _Link:
         self.newest_seq = -1
         self.first_seq = 0
         self.newest_stamp = 0
-        self.downlink_s: list[float] = []
-        self.uplink_s: list[float] = []
+        self.downlink_s: deque[float] = deque(maxlen=SAMPLES_KEPT)
+        self.uplink_s: deque[float] = deque(maxlen=SAMPLES_KEPT)
         self.lag_sum = 0.0
         self.lag_n = 0
         self.feedback_lost = False
@@ -409,7 +410,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         newest_pose = x0
         newest_step = first.step
         landings: list[tuple[int, float, float]] = []
-        latencies_ns: deque[int] = deque(maxlen=LATENCY_KEEP)
+        latencies_ns: deque[int] = deque(maxlen=SAMPLES_KEPT)
         asekf = estimators.get("asekf")
         ctl = asekf if asekf is not None else next(iter(estimators.values()))
         nis_est = ctl
@@ -420,7 +421,6 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
 
         def fuse(now_ns: int) -> None:
             """Fuse every pose that has arrived, with its lag at ``now_ns``."""
-            nonlocal newest_pose, newest_step
             arrived = inbox.drain()
             if not arrived:
                 return
@@ -432,7 +432,6 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             done = time.perf_counter_ns()
             for p, at in arrived:
                 latencies_ns.append(done - at)
-                link.seq_ring[p.seq % SEQ_RING] = p.seq
                 d = (now_ns - p.stamp_ns) * 1e-9
                 link.downlink_s.append(d)
                 link.lag_sum += d
@@ -440,21 +439,22 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
                 up = timeline.echo(p.cmd_seq, p.stamp_ns)
                 if up is not None:
                     link.uplink_s.append(up)
-                if p.seq > link.newest_seq:
-                    link.newest_seq = p.seq
-                if p.stamp_ns > link.newest_stamp:
-                    link.newest_stamp = p.stamp_ns
-                    newest_pose = np.array([p.x, p.y, p.yaw])
-                    newest_step = p.step
+                remember(p)
 
-        # Poses that arrived while the run was set up are older than its start:
-        # counted as received, not fused.
-        for p, _ in inbox.drain():
+        def remember(p: Pose) -> None:
+            """Count a received pose (for the loss) and keep the newest by stamp."""
+            nonlocal newest_pose, newest_step
             link.seq_ring[p.seq % SEQ_RING] = p.seq
+            link.newest_seq = max(link.newest_seq, p.seq)
             if p.stamp_ns > link.newest_stamp:
                 link.newest_stamp = p.stamp_ns
                 newest_pose = np.array([p.x, p.y, p.yaw])
                 newest_step = p.step
+
+        # Poses that arrived while the run was set up are older than its start:
+        # counted as received, not fused.
+        for p, _ in inbox.drain():
+            remember(p)
         loop = RateLoop(rate)
         t0, t0_ns = time.monotonic(), time.time_ns()
         tick = 0
@@ -501,7 +501,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             # -- display ---------------------------------------------------------------
             if tick % display_every == 0:
                 poses = {n: e.x for n, e in estimators.items()}
-                poses["measured"] = newest_pose
+                poses.setdefault("measured", newest_pose)  # drawn even when not compared
                 truth = inbox.latest_truth()
                 if truth is not None:
                     poses["truth"] = truth
@@ -649,7 +649,7 @@ def _finish(
         "metrics": metrics,
         "landing_rmse_mm": landing_rmse,
         "view_error": views.summary() if views is not None else {},
-        "pose_to_estimate_latency_ms": _percentiles(list(latencies_ns), 1e-6),
+        "pose_to_estimate_latency_ms": _percentiles(latencies_ns, 1e-6),
         "delays_ms": {
             "uplink": _percentiles(link.uplink_s, 1e3),
             "downlink": _percentiles(link.downlink_s, 1e3),

@@ -66,11 +66,6 @@ class PathSource:
         self._path = path
         self._i = 0
 
-    @property
-    def ticks(self) -> int:
-        """Length of the path (ticks)."""
-        return self._path.ticks
-
     def next(self, pose: np.ndarray) -> tuple[float, float]:
         u = self._path.command(self._i)
         self._i += 1

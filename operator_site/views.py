@@ -54,18 +54,12 @@ class Views:
         self.width = cfg.remote.camera_width_px
         self.height = cfg.remote.camera_height_px
         self._worker = CameraWorker(known, publish=False)
-        self._triple = False
         self.errors_delayed: list[float] = []
         self.errors_asekf: list[float] = []
 
     def _request(self, step: int, pose: np.ndarray) -> FrameRequest:
         position, orientation = camera_pose(self._robot, *(float(v) for v in pose))
         return FrameRequest(step, 0, 0.0, position, orientation)
-
-    @property
-    def ready(self) -> bool:
-        """Whether a new request would be taken."""
-        return self._worker.ready
 
     def request(
         self,
@@ -77,21 +71,16 @@ class Views:
         """Ask for the view from ``asekf``; with ``truth`` and ``delayed`` also the
         two views of the view error, rendered together. Whether it was taken."""
         reqs = [self._request(step, asekf)]
-        triple = truth is not None and delayed is not None
-        if triple:
-            assert truth is not None and delayed is not None
+        if truth is not None and delayed is not None:
             reqs += [self._request(step, truth), self._request(step, delayed)]
-        if not self._worker.request(reqs):
-            return False
-        self._triple = triple
-        return True
+        return self._worker.request(reqs)
 
     def poll(self) -> bytes | None:
         """The predicted view (RGB bytes) finished since the last call, if any."""
         reply = self._worker.poll()
         if reply is None or not reply.images:
             return None
-        if self._triple and len(reply.images) == 3:
+        if len(reply.images) == 3:
             predicted, true_view, delayed_view = reply.images
             self.errors_asekf.append(view_error(predicted, true_view))
             self.errors_delayed.append(view_error(delayed_view, true_view))

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 from conftest import start, write_config, zenoh_client
-from test_operator import LineWatcher
+from test_operator import LineWatcher, _query_channel
 
 from tp_common.wire import Pose, decode_pose
 
@@ -141,6 +141,32 @@ def _recovered(rrd: Path, lost_text: str, back_text: str) -> tuple[float, float]
     return float(steady.mean()), float(after.mean())
 
 
+def _operator(
+    cfg: str, procs: list[subprocess.Popen[str]]
+) -> tuple[subprocess.Popen[str], LineWatcher]:
+    """Start an operator and wait until it drives its path."""
+    operator = start("operator_site", "--config", cfg)
+    procs.append(operator)
+    log = LineWatcher(operator.stderr)
+    log.wait_for("driving with the raster source", 0.0, 60)
+    return operator, log
+
+
+def _stop_operator(operator: subprocess.Popen[str], log: LineWatcher) -> None:
+    operator.send_signal(signal.SIGINT)
+    operator.wait(timeout=30)
+    assert operator.returncode == 0, log.text()[-3000:]
+
+
+def _assert_stopped(truth: TruthProbe, t_kill: float) -> float:
+    """The robot came to rest within its watchdog and braking (plus a generous
+    margin for a busy machine); when it did (s after the kill)."""
+    stopped = truth.stopped_at(t_kill)
+    assert stopped is not None, "the robot did not stop"
+    assert stopped - t_kill < WATCHDOG_S + BRAKING_S + 0.3, stopped - t_kill
+    return stopped - t_kill
+
+
 def test_kill_channel_robot_stops_operator_told_loop_recovers(
     tmp_path: Path, endpoint: str, procs: list[subprocess.Popen[str]]
 ) -> None:
@@ -151,20 +177,14 @@ def test_kill_channel_robot_stops_operator_told_loop_recovers(
     session = zenoh_client(endpoint)
     try:
         truth = TruthProbe(session)
-        operator = start("operator_site", "--config", cfg)
-        procs.append(operator)
-        log = LineWatcher(operator.stderr)
-        log.wait_for("driving with the raster source", 0.0, 60)
+        operator, log = _operator(cfg, procs)
         time.sleep(3.5)
         t_kill = time.monotonic()
         channel.send_signal(signal.SIGKILL)
         channel.wait()
         t_lost = log.wait_for("feedback lost", t_kill, 5)
         time.sleep(1.5)
-        stopped = truth.stopped_at(t_kill)
-        assert stopped is not None, "the robot did not stop"
-        # The watchdog and the brakes, plus a generous margin for a busy machine.
-        assert stopped - t_kill < WATCHDOG_S + BRAKING_S + 0.3, stopped - t_kill
+        stopped = _assert_stopped(truth, t_kill)
         # The target is 100 ms; the bound leaves room for a loaded 2-core machine.
         assert t_lost - t_kill < 0.25, t_lost - t_kill
         channel2 = start("channel", "--config", cfg)
@@ -172,9 +192,7 @@ def test_kill_channel_robot_stops_operator_told_loop_recovers(
         t_back = log.wait_for("feedback back", time.monotonic(), 30)
         time.sleep(2.0)
         assert truth.moved_since(t_back + 0.5) > 0.02  # driving again (at rest: < 1 mm)
-        operator.send_signal(signal.SIGINT)
-        operator.wait(timeout=30)
-        assert operator.returncode == 0, log.text()[-3000:]
+        _stop_operator(operator, log)
     finally:
         session.close()
     steady, after = _recovered(
@@ -182,7 +200,7 @@ def test_kill_channel_robot_stops_operator_told_loop_recovers(
     )
     assert after < 2.0 * max(steady, 1.0), (steady, after)
     print(f"link loss shown {1e3 * (t_lost - t_kill):.0f} ms after the kill; robot still "
-          f"{1e3 * (stopped - t_kill):.0f} ms after; AS-EKF {steady:.2f} mm before, "
+          f"{1e3 * stopped:.0f} ms after; AS-EKF {steady:.2f} mm before, "
           f"{after:.2f} mm 1 s after recovery")  # fmt: skip
 
 
@@ -195,28 +213,19 @@ def test_kill_operator_robot_stops_and_a_new_operator_drives(
     session = zenoh_client(endpoint)
     try:
         truth = TruthProbe(session)
-        operator = start("operator_site", "--config", cfg)
-        procs.append(operator)
-        log = LineWatcher(operator.stderr)
-        log.wait_for("driving with the raster source", 0.0, 60)
+        operator, _ = _operator(cfg, procs)
         time.sleep(2.0)
         t_kill = time.monotonic()
         operator.send_signal(signal.SIGKILL)
         operator.wait()
         time.sleep(1.5)
-        stopped = truth.stopped_at(t_kill)
-        assert stopped is not None, "the robot did not stop"
-        assert stopped - t_kill < WATCHDOG_S + BRAKING_S + 0.3, stopped - t_kill
+        _assert_stopped(truth, t_kill)
         # A new operator (a new sender) is obeyed at once.
-        operator2 = start("operator_site", "--config", cfg)
-        procs.append(operator2)
-        log2 = LineWatcher(operator2.stderr)
-        t_drive = log2.wait_for("driving with the raster source", time.monotonic(), 60)
+        operator2, log2 = _operator(cfg, procs)
+        t_drive = time.monotonic()
         time.sleep(2.0)
         assert truth.moved_since(t_drive) > 0.2
-        operator2.send_signal(signal.SIGINT)
-        operator2.wait(timeout=30)
-        assert operator2.returncode == 0, log2.text()[-3000:]
+        _stop_operator(operator2, log2)
     finally:
         session.close()
 
@@ -232,21 +241,14 @@ def test_burst_loss_30_percent_for_5_s_degrades_and_recovers(
     # lost in it: 30 % loss in bursts of about 50 messages, both directions.
     burst = {"model": "gilbert_elliott", "p": 0.006, "r": 0.014, "h": 0.0, "k": 1.0}
     try:
-        operator = start("operator_site", "--config", cfg)
-        procs.append(operator)
-        log = LineWatcher(operator.stderr)
-        log.wait_for("driving with the raster source", 0.0, 60)
+        operator, log = _operator(cfg, procs)
         time.sleep(3.0)
         for loss in (burst, {"model": "none"}):
-            update = {"uplink": {"loss": loss}, "downlink": {"loss": loss}}
-            replies = list(session.get("tp/robot1/channel/config", payload=json.dumps(update)))
-            assert replies and replies[0].ok is not None
+            _query_channel(session, {"uplink": {"loss": loss}, "downlink": {"loss": loss}})
             if loss is burst:
                 time.sleep(5.0)
         time.sleep(2.5)
-        operator.send_signal(signal.SIGINT)
-        operator.wait(timeout=30)
-        assert operator.returncode == 0, log.text()[-3000:]
+        _stop_operator(operator, log)
     finally:
         session.close()
     run = _run_dir(tmp_path)

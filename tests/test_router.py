@@ -84,9 +84,11 @@ def run_operator_leg(
     assert "asekf" in out and "ekf" in out
     run_dir = next((tmp_path / "runs").iterdir())
     metrics = json.loads((run_dir / "metrics.json").read_text())["metrics"]
-    # The estimators saw the delayed poses and the truth (their accuracy is test_loop's).
+    # The estimators saw the delayed poses, stamped, and the truth: the AS-EKF
+    # compensates the delay the EKF does not (the figures themselves are test_loop's).
     for name in ("ekf", "asekf"):
         assert math.isfinite(metrics[name]["rmse_mm"]), metrics
+    assert metrics["asekf"]["rmse_mm"] < 0.5 * metrics["ekf"]["rmse_mm"], metrics
     return dict(metrics)
 
 
