@@ -73,6 +73,8 @@ ROOT = "tp/robot1"
 #: applied (s).
 COMMAND_PERIOD_S = 0.02
 LINEAR_MPS = 0.1
+#: Time for an e-stop clear to reach the robot before the next checked command (s).
+CLEAR_SETTLE_S = 0.2
 ECHO_TIMEOUT_S = 5.0
 #: Time given to the operator to work through its queued messages (s).
 OPERATOR_DRAIN_S = 1.0
@@ -485,6 +487,11 @@ def test_remote_survives_and_counts_fuzzed_commands_and_estops(
         estop_pub.put(encode_estop(EStop(1, time.time_ns(), False)))
         t_clear = time.monotonic()
         uplink_sent += 2
+        # The clear and the next command travel on different keys and may arrive
+        # in either order; a command that lands before the clear is dropped by it,
+        # by design (a clear never resumes motion by itself). Let the clear land
+        # before the next command that must be applied.
+        time.sleep(CLEAR_SETTLE_S)
         while any(f.is_alive() for f in fuzzers):
             command()
             checked += 1
