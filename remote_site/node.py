@@ -143,7 +143,7 @@ def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int
         except WireError as exc:
             bad.drop("estop", exc.reason)
             return
-        gate.estop(req.engage)
+        gate.estop(req, time.time_ns())
 
     with ExitStack() as stack:
         # The renderer process starts first: it boots while the world is built.
@@ -251,6 +251,7 @@ def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int
                     "camera_skipped": camera.skipped if camera else 0,
                     "collisions": collisions.count,
                     "watchdog_trips": gate.watchdog_trips,
+                    "estop_latched": gate.estopped,
                     "bad_messages": bad.total,
                 }
                 stats_pub.put(msgpack.packb(stats))

@@ -15,8 +15,33 @@ Decisions made here:
 * Stale commands: a command whose ``stamp_ns`` is older than
   ``max_command_age_s`` (clocks synchronised; 0 turns the check off) is dropped
   and counted: driving on a command that old is driving blind.
-* Emergency stop: ``engage`` latches a stop that only an explicit ``clear``
-  releases; while latched the target is zero whatever arrives.
+* Emergency stop (:class:`EStopLatch`): ``engage`` latches a stop that only an
+  explicit ``clear`` releases; while latched the target is zero whatever
+  arrives. A network that delays, reorders, duplicates or replays must never
+  release it, so:
+
+  - An ENGAGE is always applied, whatever its age, order or sender: stopping
+    is always safe, and a stop that arrives late or out of order is still a
+    stop somebody asked for. (The price: an old ENGAGE overtaken by a newer
+    CLEAR latches the robot again, and the operator clears once more.)
+  - A CLEAR is applied only if it is fresh (stamped no more than
+    ``max_command_age_s`` before its arrival, nor that much after it: a clock
+    that far ahead is no clock to trust) and newer, by ``seq``, than the last
+    e-stop message applied from its sender. A replayed or overtaken CLEAR
+    fails one of the two.
+  - ENGAGE dominates: a CLEAR releases the latch only if it is newer than every
+    ENGAGE that holds it: by ``seq`` for its own sender's, by ``stamp_ns`` for
+    other senders' (clocks synchronised). It drops the holders it is newer
+    than; the robot stays latched while any remain.
+  - Whatever cannot be decided keeps the robot latched: a CLEAR with no wall
+    clock to check it against, a stamp out of range, an order in doubt.
+  - A clear does not resume motion by itself: commands stamped before the CLEAR
+    that released the latch were sent while it held, and are dropped.
+* Per-sender state is bounded (:data:`MAX_SENDERS` ids, least recently used
+  forgotten first), so a peer that invents sender ids cannot grow the robot's
+  memory. Forgetting a command sender only means its next command is taken as
+  a new sender's. E-stop holders are never forgotten: past the bound, the
+  evicted holders' newest stamp is kept, and a CLEAR must be newer than it too.
 * Watchdog: no valid command for ``watchdog_timeout_s`` -> the target becomes
   zero and the robot brakes at its acceleration limits (the Beam driver and
   twist_mux do the same with their command timeouts).
@@ -31,10 +56,13 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from dataclasses import dataclass
 
+from tp_common.bounded import LruDict
 from tp_common.config import RobotConfig
-from tp_common.wire import BadMessages, CmdVel
+from tp_common.ratelimit import LogThrottle
+from tp_common.wire import BadMessages, CmdVel, EStop
 
 log = logging.getLogger("tp-remote")
 
@@ -43,6 +71,8 @@ MAX_REORDER = 10_000
 #: Larger speeds than these are refused as absurd (m/s, rad/s).
 ABSURD_LINEAR_MPS = 100.0
 ABSURD_ANGULAR_RADPS = 100.0
+#: Most sender ids whose state (command seq, e-stop seq, e-stop holders) is kept.
+MAX_SENDERS = 64
 
 
 @dataclass(frozen=True)
@@ -86,6 +116,95 @@ class DriveLimiter:
         return self.linear, self.angular
 
 
+@dataclass
+class _Engage:
+    """The newest ENGAGE of one sender that holds the latch."""
+
+    seq: int
+    stamp_ns: int
+
+
+class EStopLatch:
+    """The emergency-stop latch and the rules that set and release it (module
+    docstring). Not thread-safe: the gate holds its lock around every call.
+
+    Parameters
+    ----------
+    max_age_ns : how old (and how far ahead) a CLEAR's stamp may be (ns); 0 turns
+        the freshness check off (unsynchronised clocks), leaving the ordering.
+    """
+
+    def __init__(self, max_age_ns: int) -> None:
+        self._max_age_ns = max_age_ns
+        self._last_seq: LruDict[str, int] = LruDict(MAX_SENDERS)
+        self._holders: LruDict[str, _Engage] = LruDict(MAX_SENDERS)
+        #: Newest stamp of the holders evicted to bound the memory (ns), or None.
+        self._evicted_stamp_ns: int | None = None
+        #: Whether the stop is latched.
+        self.latched = False
+        #: Times the latch went from released to latched.
+        self.engagements = 0
+        #: Stamp of the CLEAR that last released the latch (ns); -1 before one.
+        self.released_stamp_ns = -1
+
+    def offer(self, e: EStop, wall_ns: int | None) -> str | None:
+        """Apply an e-stop message received at wall clock ``wall_ns`` (ns, None if
+        unknown); None if applied in full, else why it was refused or why the
+        latch still holds."""
+        if e.engage:
+            self._engage(e)
+            return None
+        return self._clear(e, wall_ns)
+
+    @property
+    def senders_tracked(self) -> int:
+        """Sender ids kept: last e-stop seq and latch holders."""
+        return len(self._last_seq) + len(self._holders)
+
+    def _engage(self, e: EStop) -> None:
+        last = self._last_seq.get(e.sender)
+        self._last_seq.put(e.sender, e.seq if last is None else max(last, e.seq))
+        held = self._holders.get(e.sender)
+        if held is None:
+            held = _Engage(e.seq, e.stamp_ns)
+        else:
+            held = _Engage(max(held.seq, e.seq), max(held.stamp_ns, e.stamp_ns))
+        evicted = self._holders.put(e.sender, held)
+        if evicted is not None:
+            stamp = evicted[1].stamp_ns
+            prior = self._evicted_stamp_ns
+            self._evicted_stamp_ns = stamp if prior is None else max(prior, stamp)
+        if not self.latched:
+            self.engagements += 1
+        self.latched = True
+
+    def _clear(self, e: EStop, wall_ns: int | None) -> str | None:
+        if self._max_age_ns > 0:
+            if wall_ns is None:
+                return "clear without a clock to check it"
+            if wall_ns - e.stamp_ns > self._max_age_ns:
+                return "stale clear"
+            if e.stamp_ns - wall_ns > self._max_age_ns:
+                return "clear stamped in the future"
+        last = self._last_seq.get(e.sender)
+        if last is not None and e.seq <= last:
+            return "clear out of order"
+        self._last_seq.put(e.sender, e.seq)
+        for sender, held in self._holders.items():
+            newer = e.seq > held.seq if sender == e.sender else e.stamp_ns > held.stamp_ns
+            if newer:
+                self._holders.pop(sender)
+        evicted = self._evicted_stamp_ns
+        if evicted is not None and e.stamp_ns > evicted:
+            self._evicted_stamp_ns = evicted = None
+        if len(self._holders) or evicted is not None:
+            return "clear older than an engage"
+        if self.latched:
+            self.latched = False
+            self.released_stamp_ns = e.stamp_ns
+        return None
+
+
 class CommandGate:
     """Turns received commands into safe motor commands, one step at a time.
 
@@ -107,13 +226,14 @@ class CommandGate:
     ) -> None:
         self._timeout_s = watchdog_timeout_s
         self._max_age_ns = int(max_command_age_s * 1e9)
-        self._estop = False
-        self.estop_engagements = 0
+        self._latch = EStopLatch(self._max_age_ns)
+        self._log = LogThrottle(log)
         self._bad = bad
         self._lock = threading.Lock()
         self._target: CmdVel | None = None
         self._last_rx_s = -math.inf
-        self._last_seq: dict[str, int] = {}
+        # Forgetting a sender only makes its next command count as a new sender's.
+        self._last_seq: LruDict[str, int] = LruDict(MAX_SENDERS)
         self._limiter = DriveLimiter(robot)
         self._applied_seq = -1
         self.watchdog_trips = 0
@@ -132,40 +252,71 @@ class CommandGate:
         with self._lock:
             last = self._last_seq.get(cmd.sender)
             if last is not None and last - MAX_REORDER <= cmd.seq <= last:
-                stale = True
+                refused = "out of order"
+            elif cmd.stamp_ns < self._latch.released_stamp_ns:
+                refused = "sent while e-stopped"
             else:
-                stale = False
-                self._last_seq[cmd.sender] = cmd.seq
+                refused = ""
+                self._last_seq.put(cmd.sender, cmd.seq)
                 self._target = cmd
                 self._last_rx_s = now_s
-        if stale:
-            self._bad.drop("cmd_vel", "out of order")
+        if refused:
+            self._bad.drop("cmd_vel", refused)
             return False
         return True
 
-    def estop(self, engage: bool) -> None:
-        """Engage (latch) or clear the emergency stop."""
+    def estop(self, req: EStop, wall_ns: int | None = None) -> bool:
+        """Offer a decoded e-stop message received at wall clock ``wall_ns`` (ns);
+        whether it was applied in full (a refused CLEAR is counted, and the
+        robot stays latched)."""
         with self._lock:
-            if engage and not self._estop:
-                self.estop_engagements += 1
-                log.warning("emergency stop engaged: braking, latched until cleared")
-            elif not engage and self._estop:
-                log.info("emergency stop cleared")
+            was = self._latch.latched
+            refused = self._latch.offer(req, wall_ns)
+            now = self._latch.latched
+            if was and not now:
                 # Commands sent while latched must not resume motion by themselves.
                 self._target = None
-            self._estop = engage
+        # Throttled: a peer toggling the latch must not flood the robot's log.
+        if now and not was:
+            self._log.log(
+                logging.WARNING, "engaged", time.monotonic(),
+                "emergency stop engaged by %r: braking, latched until cleared", req.sender,
+            )  # fmt: skip
+        elif was and not now:
+            self._log.log(
+                logging.INFO,
+                "cleared",
+                time.monotonic(),
+                "emergency stop cleared by %r",
+                req.sender,
+            )
+        if refused:
+            self._bad.drop("estop", refused)
+            return False
+        return True
 
     @property
     def estopped(self) -> bool:
         """Whether the emergency stop is latched."""
-        return self._estop
+        return self._latch.latched
+
+    @property
+    def estop_engagements(self) -> int:
+        """Times the emergency stop went from released to latched."""
+        return self._latch.engagements
+
+    @property
+    def senders_tracked(self) -> int:
+        """Sender ids whose state the gate keeps (bounded by ``MAX_SENDERS`` per kind)."""
+        with self._lock:
+            return len(self._last_seq) + self._latch.senders_tracked
 
     def output(self, now_s: float, dt_s: float) -> MotorCommand:
         """The motor command for the step starting at monotonic ``now_s``."""
         with self._lock:
             target = self._target
             fresh = now_s - self._last_rx_s <= self._timeout_s
-            estop = self._estop
+            estop = self._latch.latched
         if estop:
             want_v = want_w = 0.0
         elif fresh and target is not None:

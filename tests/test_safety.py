@@ -4,17 +4,22 @@ from __future__ import annotations
 
 import logging
 import math
+import tracemalloc
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
 
-from remote_site.safety import CommandGate
+from remote_site.safety import MAX_SENDERS, CommandGate
 from remote_site.sim import RobotSim
 from tp_common.config import RobotConfig, load_config
-from tp_common.wire import BadMessages, CmdVel
+from tp_common.wire import BadMessages, CmdVel, EStop
 
 DT = 1.0 / 500.0
 WATCHDOG_S = 0.25
+SECOND_NS = 1_000_000_000
+#: A wall clock reading for the e-stop tests (ns).
+NOW_NS = 1_800_000_000 * SECOND_NS
 
 
 @pytest.fixture
@@ -114,38 +119,167 @@ def test_estop_latches_until_cleared(robot: RobotConfig) -> None:
     gate, _ = _gate(robot)
     t, seq = 0.0, 0
     for _ in range(500):
-        gate.offer(CmdVel(seq, 0, 0.4, 0.0, "op"), t)
+        gate.offer(CmdVel(seq, NOW_NS, 0.4, 0.0, "op"), t)
         gate.output(t, DT)
         seq, t = seq + 1, t + DT
-    gate.estop(True)
+    assert gate.estop(EStop(0, NOW_NS, True, "op"), NOW_NS)
     for _ in range(500):  # commands keep coming: the latch holds
-        gate.offer(CmdVel(seq, 0, 0.4, 0.0, "op"), t)
+        gate.offer(CmdVel(seq, NOW_NS, 0.4, 0.0, "op"), t)
         m = gate.output(t, DT)
         seq, t = seq + 1, t + DT
     assert m.linear_mps == 0.0 and gate.estopped
-    gate.estop(False)
+    assert gate.estop(EStop(1, NOW_NS + 1, False, "op"), NOW_NS)
     assert gate.output(t, DT).linear_mps == 0.0  # clearing alone does not resume motion
-    gate.offer(CmdVel(seq, 0, 0.4, 0.0, "op"), t)
+    gate.offer(CmdVel(seq, NOW_NS + 2, 0.4, 0.0, "op"), t)
     assert gate.output(t, DT).linear_mps > 0.0
     assert gate.estop_engagements == 1
 
 
-def test_stale_commands_are_dropped(robot: RobotConfig) -> None:
+def _latched_gate(robot: RobotConfig, max_age_s: float = 1.0) -> tuple[CommandGate, BadMessages]:
     bad = BadMessages(logging.getLogger("test"))
-    gate = CommandGate(robot, WATCHDOG_S, bad, max_command_age_s=0.5)
-    now_ns = 10_000_000_000
-    assert not gate.offer(CmdVel(0, now_ns - 600_000_000, 0.4, 0.0, "op"), 0.0, now_ns)
+    gate = CommandGate(robot, WATCHDOG_S, bad, max_command_age_s=max_age_s)
+    assert gate.estop(EStop(10, NOW_NS, True, "op"), NOW_NS)
+    return gate, bad
+
+
+def test_a_clear_overtaken_by_its_engage_releases_nothing(robot: RobotConfig) -> None:
+    """The operator sends CLEAR then ENGAGE; the link delivers ENGAGE first."""
+    gate, bad = _latched_gate(robot)
+    assert gate.estop(EStop(12, NOW_NS + 2_000_000, True, "op"), NOW_NS + 3_000_000)
+    assert not gate.estop(EStop(11, NOW_NS + 1_000_000, False, "op"), NOW_NS + 4_000_000)
+    assert gate.estopped
+    assert bad.summary() == {"estop: clear out of order": 1}
+
+
+def test_a_replayed_clear_releases_nothing(robot: RobotConfig) -> None:
+    gate, bad = _latched_gate(robot)
+    assert gate.estop(EStop(11, NOW_NS + 1, False, "op"), NOW_NS + 1)
+    assert not gate.estopped
+    assert gate.estop(EStop(12, NOW_NS + 2, True, "op"), NOW_NS + 2)
+    # The old CLEAR again, at once (seq) and much later (age), and from a sender
+    # id the robot has never seen (a replay cannot pass for a new sender's).
+    assert not gate.estop(EStop(11, NOW_NS + 1, False, "op"), NOW_NS + 3)
+    assert not gate.estop(EStop(11, NOW_NS + 1, False, "op"), NOW_NS + 5 * SECOND_NS)
+    assert not gate.estop(EStop(11, NOW_NS + 1, False, "other"), NOW_NS + 3)
+    assert gate.estopped
+    assert bad.summary() == {
+        "estop: clear older than an engage": 1,
+        "estop: clear out of order": 1,
+        "estop: stale clear": 1,
+    }
+
+
+def test_an_engage_always_latches(robot: RobotConfig) -> None:
+    """Stale, overtaken or from a sender with a lower seq: a stop is a stop."""
+    gate, _ = _latched_gate(robot)
+    assert gate.estop(EStop(11, NOW_NS + 1, False, "op"), NOW_NS + 1)
+    assert gate.estop(EStop(3, NOW_NS - 60 * SECOND_NS, True, "op"), NOW_NS + 2)
+    assert gate.estopped
+    assert gate.estop(EStop(12, NOW_NS + 3, False, "op"), NOW_NS + 3)
+    assert not gate.estopped
+    assert gate.estop(EStop(0, NOW_NS + 4, True, ""), NOW_NS + 4)
+    assert gate.estopped and gate.estop_engagements == 3
+
+
+def test_a_clear_must_be_newer_than_every_engage(robot: RobotConfig) -> None:
+    gate, bad = _latched_gate(robot)  # "op" engaged at NOW_NS
+    assert gate.estop(EStop(0, NOW_NS + 5_000, True, "safety-monitor"), NOW_NS + 5_000)
+    # Newer than op's own engage, older than the monitor's: still latched.
+    assert not gate.estop(EStop(11, NOW_NS + 4_000, False, "op"), NOW_NS + 6_000)
+    assert gate.estopped
+    # Newer than both.
+    assert gate.estop(EStop(12, NOW_NS + 6_000, False, "op"), NOW_NS + 7_000)
+    assert not gate.estopped
+    assert bad.summary() == {"estop: clear older than an engage": 1}
+
+
+def test_a_clear_that_cannot_be_checked_keeps_the_latch(robot: RobotConfig) -> None:
+    gate, bad = _latched_gate(robot)
+    assert not gate.estop(EStop(11, NOW_NS, False, "op"), None)  # no wall clock
+    assert not gate.estop(EStop(12, NOW_NS + 5 * SECOND_NS, False, "op"), NOW_NS)  # future
+    assert not gate.estop(EStop(13, NOW_NS - 2 * SECOND_NS, False, "op"), NOW_NS)  # stale
+    assert gate.estopped
+    assert bad.summary() == {
+        "estop: clear without a clock to check it": 1,
+        "estop: clear stamped in the future": 1,
+        "estop: stale clear": 1,
+    }
+    # With the age check off (unsynchronised clocks) the order alone decides.
+    off, _ = _latched_gate(robot, max_age_s=0.0)
+    assert not off.estop(EStop(9, NOW_NS + 1, False, "op"), None)
+    assert off.estop(EStop(11, NOW_NS + 1, False, "op"), None)
+    assert not off.estopped
+
+
+def test_commands_sent_while_latched_do_not_move_it_after_the_clear(robot: RobotConfig) -> None:
+    gate, bad = _latched_gate(robot)
+    sent_latched = CmdVel(0, NOW_NS + 1_000, 0.4, 0.0, "op")
+    assert gate.estop(EStop(11, NOW_NS + 2_000, False, "op"), NOW_NS + 2_000)
+    assert not gate.offer(sent_latched, 0.0, NOW_NS + 3_000)  # overtaken by the clear
     assert gate.output(0.0, DT).linear_mps == 0.0
-    assert gate.offer(CmdVel(1, now_ns - 100_000_000, 0.4, 0.0, "op"), 0.0, now_ns)
-    assert bad.summary() == {"cmd_vel: stale": 1}
-    off = CommandGate(robot, WATCHDOG_S, bad, max_command_age_s=0.0)
-    assert off.offer(CmdVel(0, 0, 0.4, 0.0, "op"), 0.0, now_ns)  # check turned off
+    assert gate.offer(CmdVel(1, NOW_NS + 4_000, 0.4, 0.0, "op"), 0.0, NOW_NS + 4_000)
+    assert gate.output(0.0, DT).linear_mps > 0.0
+    assert bad.summary() == {"cmd_vel: sent while e-stopped": 1}
 
 
-def test_a_forged_huge_seq_cannot_block_the_operator(robot: RobotConfig) -> None:
+def test_estop_rules_hold_through_any_reordering(robot: RobotConfig) -> None:
+    """Random ENGAGE/CLEAR sequences from two senders, delivered shuffled, with
+    duplicates and replays: every ENGAGE latches, the robot is released only by
+    a CLEAR newer than every ENGAGE delivered since the last release, and it
+    ends latched whenever the newest message sent is an ENGAGE."""
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        bad = BadMessages(logging.getLogger("test"))
+        gate = CommandGate(robot, WATCHDOG_S, bad, max_command_age_s=1.0)
+        sent: list[EStop] = []
+        seqs = {"a": 0, "b": 0}
+        for k in range(int(rng.integers(1, 12))):
+            who = "a" if rng.random() < 0.7 else "b"
+            sent.append(EStop(seqs[who], NOW_NS + k * 1_000_000, bool(rng.random() < 0.5), who))
+            seqs[who] += 1
+        order = list(rng.permutation(len(sent)))
+        order += list(rng.choice(len(sent), size=int(rng.integers(0, 4))))  # dups, replays
+        engages: list[EStop] = []
+        for i in order:
+            e = sent[i]
+            was = gate.estopped
+            gate.estop(e, NOW_NS + 20_000_000)
+            if e.engage:
+                engages.append(e)
+                assert gate.estopped
+            elif was and not gate.estopped:
+                for g in engages:  # it may release only if newer than each that holds
+                    newer = e.seq > g.seq if g.sender == e.sender else e.stamp_ns > g.stamp_ns
+                    assert newer, (sent, order)
+                engages.clear()
+        newest = sent[-1]
+        if newest.engage:
+            assert gate.estopped, (sent, order)
+
+
+def test_per_sender_state_stays_bounded(robot: RobotConfig) -> None:
+    """Floods of 100k sender ids (commands, CLEARs, ENGAGEs) leave memory bounded,
+    and forgetting senders never releases the latch."""
     gate, _ = _gate(robot)
-    assert gate.offer(CmdVel(100, 0, 0.1, 0.0, "op"), 0.0)
-    assert gate.offer(CmdVel(2**62, 0, 0.0, 0.0, "op"), 0.001)  # forged, same sender id
-    assert gate.offer(CmdVel(101, 0, 0.2, 0.0, "op"), 0.002)  # the real operator goes on
-    assert gate.output(0.002, DT).cmd_seq == 101
-    assert not gate.offer(CmdVel(99, 0, 0.2, 0.0, "op"), 0.003)  # a genuine reorder
+    n = 100_000
+    tracemalloc.start()
+    try:
+        for k in range(2_000):  # warm up the allocator and the maps
+            gate.offer(CmdVel(k, NOW_NS, 0.1, 0.0, f"warm-{k}"), 0.0)
+            gate.estop(EStop(k, NOW_NS, False, f"warm-{k}"), NOW_NS)
+        before, _ = tracemalloc.get_traced_memory()
+        for k in range(n):
+            gate.offer(CmdVel(k, NOW_NS, 0.1, 0.0, f"cmd-{k}"), 0.0)
+            gate.estop(EStop(k, NOW_NS, False, f"clear-{k}"), NOW_NS)
+            gate.estop(EStop(k, NOW_NS + k, True, f"engage-{k}"), NOW_NS)
+        after, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert gate.senders_tracked <= 3 * MAX_SENDERS
+    assert after - before < 256 * 1024, after - before  # unbounded, it grows by ~40 MB
+    # Most holders were forgotten; a CLEAR older than any of them still releases nothing.
+    assert gate.estopped
+    assert not gate.estop(EStop(1, NOW_NS + n // 2, False, "op"), NOW_NS)
+    assert gate.estopped
+    assert gate.estop(EStop(2, NOW_NS + n, False, "op"), NOW_NS)
+    assert not gate.estopped

@@ -24,6 +24,8 @@ WIRE_VERSION = 1
 
 #: Largest payload a decoder looks at (bytes); larger ones are refused unread.
 MAX_PAYLOAD_BYTES = 1 << 20
+#: Longest ``sender`` id of a command or e-stop (characters).
+MAX_SENDER_CHARS = 128
 
 REMOTE = "remote"
 OPERATOR = "operator"
@@ -359,16 +361,30 @@ def decode_pose(payload: bytes) -> Pose:
 @dataclass(frozen=True, slots=True)
 class EStop:
     """An emergency-stop request (``topic = estop``): ``engage`` latches a stop,
-    ``engage = False`` clears it."""
+    ``engage = False`` clears it.
+
+    ``sender`` identifies the publishing process (empty if not given): the robot
+    orders e-stop messages per sender by ``seq``, as it does commands, and a
+    clear must be newer than every engage it releases (``remote_site.safety``).
+    """
 
     seq: int
     stamp_ns: int
     engage: bool
+    sender: str = ""
 
 
 def encode_estop(e: EStop) -> bytes:
     """Encode an :class:`EStop` as a v1 msgpack map."""
-    return _pack({"ver": WIRE_VERSION, "seq": e.seq, "stamp_ns": e.stamp_ns, "engage": e.engage})
+    m: dict[str, Any] = {
+        "ver": WIRE_VERSION,
+        "seq": e.seq,
+        "stamp_ns": e.stamp_ns,
+        "engage": e.engage,
+    }
+    if e.sender:
+        m["sender"] = e.sender
+    return _pack(m)
 
 
 def decode_estop(payload: bytes) -> EStop:
@@ -384,7 +400,14 @@ def decode_estop(payload: bytes) -> EStop:
     engage = m.get("engage")
     if type(engage) is not bool:
         raise WireError("bad engage")
-    return EStop(seq, stamp, engage)
+    return EStop(seq, stamp, engage, _sender(m))
+
+
+def _sender(m: dict[str, Any]) -> str:
+    sender = m.get("sender", "")
+    if not isinstance(sender, str) or len(sender) > MAX_SENDER_CHARS:
+        raise WireError("bad sender")
+    return sender
 
 
 def decode_cmd_vel(payload: bytes) -> CmdVel:
@@ -397,15 +420,12 @@ def decode_cmd_vel(payload: bytes) -> CmdVel:
     """
     m = _unpack(payload)
     seq, stamp = _header(m)
-    sender = m.get("sender", "")
-    if not isinstance(sender, str) or len(sender) > 128:
-        raise WireError("bad sender")
     return CmdVel(
         seq=seq,
         stamp_ns=stamp,
         linear=_float(m, "linear"),
         angular=_float(m, "angular"),
-        sender=sender,
+        sender=_sender(m),
     )
 
 
