@@ -1,6 +1,7 @@
 """``tp-certs``: a development certificate authority and one identity per process.
 
-Writes into ``OUTDIR``:
+``tp-certs OUTDIR [--host NAME]... [--name IDENTITY]... [--days N] [--force]``
+writes into ``OUTDIR`` (created if missing):
 
 - ``ca.pem``, ``ca-key.pem``: a self-signed CA (the only trust anchor of a run);
 - ``<name>.pem``, ``<name>-key.pem`` for ``router``, ``remote``, ``channel`` and
@@ -15,19 +16,58 @@ Writes into ``OUTDIR``:
   ``tp-operator --zenoh-config OUTDIR/operator.json5 --connect tls/HOST:7447``
   joins the run with the operator's identity.
 
-Keys are ECDSA P-256 in PKCS#8 PEM, written with mode 0600. Nothing is
-overwritten unless ``--force`` is given. This is a development CA: no
-revocation, no intermediate, the CA key lies next to the certificates (see
+``tp-certs add OUTDIR NAME [NAME...] [--host NAME]... [--days N] [--force]``
+issues the three files of each ``NAME`` from the CA already in ``OUTDIR``,
+exactly as the full run does, and touches nothing else: not the CA, not any
+other identity. ``--force`` replaces only the named identities' files. It
+refuses a missing CA, a CA key that does not match ``ca.pem``, and an expired
+CA; a certificate never outlives its CA.
+
+An identity name becomes a common name and three file names, so it is 1 to 64
+letters, digits, ``-``, ``_`` or ``.``, starting with a letter or digit; ``ca``
+and names ending in ``-key`` (which would collide with a key file) are refused.
+
+How files are written, because ``OUTDIR`` holds private keys:
+
+- ``OUTDIR`` must be a real directory (not a symbolic link) owned by the user
+  running ``tp-certs`` and not world-writable; every file is created relative
+  to that opened directory, so swapping a path component afterwards changes
+  nothing.
+- No symbolic link is ever followed: a file is first written in full under a
+  temporary name created exclusively (``O_CREAT | O_EXCL | O_NOFOLLOW``) in
+  ``OUTDIR``, then hard-linked to its name, which fails if anything, even a
+  dangling link, has that name. With ``--force`` it is renamed over the old
+  entry instead, which replaces the entry and never writes through it; a
+  symbolic link in the way is refused even then.
+- All keys and certificates are made before the first file is written, each
+  file is complete (written and synced) before it gets its name, and the files
+  of a run appear together or not at all: a run that fails or is interrupted
+  (Ctrl-C) puts back every entry it had replaced, so it leaves no half-written
+  key and no mix of old and new files. Only a hard kill (power loss, SIGKILL)
+  during the final renames can leave such a mix, each file still complete,
+  and hidden ``.tp-certs-*.tmp`` files, which may be deleted.
+
+Keys are ECDSA P-256 in PKCS#8 PEM, mode 0600 (certificates and configs 0644).
+This is a development CA: no revocation, no intermediate, an unencrypted CA
+key. Keep that key off the machines of a run: make the CA on an offline
+machine, copy to each host only ``ca.pem`` and that host's identity
+(``<name>.pem``, ``<name>-key.pem``, ``<name>.json5``), and run
+``tp-certs add`` where the CA key lives (``docs/deploy.md``,
 ``docs/security.md``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
+import errno
 import ipaddress
 import json
 import os
+import re
+import secrets
+import stat
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -37,8 +77,10 @@ from typing import Any
 
 import zenoh
 from cryptography import x509
+from cryptography.exceptions import UnsupportedAlgorithm
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric.types import CertificatePublicKeyTypes
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from tp_common.cli import EXIT_USAGE
@@ -53,12 +95,24 @@ DEFAULT_HOSTS = ("localhost", "127.0.0.1")
 DEFAULT_VALIDITY_DAYS = 825
 #: Common name of the development CA.
 CA_NAME = "telepresence-delay development CA"
+#: File names of the CA's certificate and private key in ``OUTDIR``.
+CA_CERT_FILE = "ca.pem"
+CA_KEY_FILE = "ca-key.pem"
 #: The shipped example Zenoh configs (in package ``tp_config``) the per-identity ones start from.
 ROUTER_TEMPLATE = "router-tls.json5"
 CLIENT_TEMPLATE = "client-tls.json5"
 #: Zenoh config keys of the certificate files: (CA, own certificate, own key).
 ROUTER_TLS_KEYS = ("root_ca_certificate", "listen_certificate", "listen_private_key")
 CLIENT_TLS_KEYS = ("root_ca_certificate", "connect_certificate", "connect_private_key")
+#: A usable identity name: a common name of at most 64 characters (X.509's upper
+#: bound) that is also a plain file name, and not an option on a command line.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+#: Permission bits of private keys, and of certificates and Zenoh configs.
+KEY_MODE = 0o600
+PUBLIC_MODE = 0o644
+
+_HINT_FULL = "use --force to overwrite every file"
+_HINT_ADD = "use --force to replace that identity's files"
 
 
 class CertsError(RuntimeError):
@@ -75,6 +129,15 @@ class Identity:
     zenoh_config: Path
 
 
+@dataclass(frozen=True)
+class _File:
+    """One file to write: its name in ``OUTDIR``, its contents and permission bits."""
+
+    name: str
+    data: bytes
+    mode: int
+
+
 def identity_files(outdir: Path, name: str) -> Identity:
     """Where the certificate, key and Zenoh config of identity ``name`` go in ``outdir``."""
     return Identity(
@@ -83,6 +146,40 @@ def identity_files(outdir: Path, name: str) -> Identity:
         key=outdir / f"{name}-key.pem",
         zenoh_config=outdir / f"{name}.json5",
     )
+
+
+def check_name(name: str) -> None:
+    """Check that ``name`` can be an identity: a common name and three file names.
+
+    Raises
+    ------
+    CertsError
+        It does not match `NAME_PATTERN`, or its files would collide with the
+        CA's or with another identity's key.
+    """
+    if not NAME_PATTERN.fullmatch(name):
+        raise CertsError(
+            f"identity {name!r}: use 1 to 64 letters, digits, '-', '_' or '.', "
+            "starting with a letter or digit"
+        )
+    # Compared without case: on a case-insensitive file system CA.pem is ca.pem.
+    if name.lower() == "ca":
+        raise CertsError("identity 'ca' is the certificate authority's file name")
+    if name.lower().endswith("-key"):
+        raise CertsError(f"identity {name!r}: names ending in '-key' are key files")
+
+
+def _check_request(names: Sequence[str], days: int) -> list[str]:
+    """The distinct ``names``, in order, once they and ``days`` are known to be usable."""
+    for name in names:
+        check_name(name)
+    if days <= 0:
+        raise CertsError(f"--days {days}: must be positive")
+    try:
+        datetime.datetime.now(datetime.UTC) + datetime.timedelta(days=days)
+    except OverflowError:
+        raise CertsError(f"--days {days}: beyond the year 9999") from None
+    return list(dict.fromkeys(names))
 
 
 def example_config_path(name: str) -> Path:
@@ -153,6 +250,9 @@ def _issue(
 ) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
     key = _new_key()
     now = datetime.datetime.now(datetime.UTC)
+    # A chain is invalid once its CA has expired, so a longer validity would
+    # only promise what it cannot keep (this matters for ``add`` to an older CA).
+    not_after = min(now + datetime.timedelta(days=days), ca_cert.not_valid_after_utc)
     cert = (
         x509.CertificateBuilder()
         .subject_name(_name(common_name))
@@ -160,7 +260,7 @@ def _issue(
         .public_key(key.public_key())
         .serial_number(x509.random_serial_number())
         .not_valid_before(now - datetime.timedelta(minutes=5))
-        .not_valid_after(now + datetime.timedelta(days=days))
+        .not_valid_after(not_after)
         .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
         .add_extension(
             x509.KeyUsage(
@@ -206,14 +306,223 @@ def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
     )
 
 
-def _write(path: Path, data: bytes, mode: int) -> None:
-    """Write ``data`` to ``path`` with permission bits ``mode``, also when it existed."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
+def _spki(key: CertificatePublicKeyTypes) -> bytes:
+    return key.public_bytes(
+        serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo
+    )
+
+
+def _open_outdir(outdir: Path, create: bool) -> int:
+    """Open ``outdir`` for writing into; a directory file descriptor the caller closes.
+
+    Parameters
+    ----------
+    outdir
+        The output directory.
+    create
+        Make it (mode 0755, and its parents) if it is missing.
+
+    Raises
+    ------
+    CertsError
+        It is missing (without ``create``), a symbolic link, not a directory, not
+        owned by this process's user, or world-writable: anyone else who may
+        change its entries could swap a certificate or key for their own.
+    """
+    if create and not os.path.lexists(outdir):
+        try:
+            outdir.mkdir(mode=0o755, parents=True, exist_ok=True)
+        except OSError as exc:
+            raise CertsError(f"cannot create {outdir}: {exc.strerror or exc}") from None
     try:
-        os.fchmod(fd, mode)  # os.open's mode applies only to a new file (and the umask)
-        os.write(fd, data)
+        # O_NOFOLLOW: the checks below are of this directory, and every file is
+        # then made relative to this very descriptor.
+        fd = os.open(outdir, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise CertsError(f"{outdir}: no such directory") from None
+    except OSError as exc:
+        if os.path.islink(outdir):
+            raise CertsError(f"{outdir} is a symbolic link: give the real directory") from None
+        if exc.errno == errno.ENOTDIR:
+            raise CertsError(f"{outdir} is not a directory") from None
+        raise CertsError(f"cannot open {outdir}: {exc.strerror or exc}") from None
+    st = os.fstat(fd)
+    problem = None
+    if st.st_uid != os.geteuid():
+        problem = f"{outdir} is owned by uid {st.st_uid}, not by this user (uid {os.geteuid()})"
+    elif st.st_mode & stat.S_IWOTH:
+        problem = f"{outdir} is world-writable: use a directory only you can change"
+    if problem is not None:
+        os.close(fd)
+        raise CertsError(problem)
+    return fd
+
+
+def _check_entries(
+    dir_fd: int, outdir: Path, names: Sequence[str], replace: bool, hint: str
+) -> None:
+    """Check that each of ``names`` in the directory may be written.
+
+    A missing entry may; an existing regular file only when ``replace``; a
+    symbolic link (dangling or not) or anything else never.
+
+    Raises
+    ------
+    CertsError
+        An entry may not be written; ``hint`` is appended to the message for an
+        existing file.
+    """
+    for name in names:
+        try:
+            st = os.stat(name, dir_fd=dir_fd, follow_symlinks=False)
+        except FileNotFoundError:
+            continue
+        if stat.S_ISLNK(st.st_mode):
+            raise CertsError(f"{outdir / name} is a symbolic link: refusing to write through it")
+        if not stat.S_ISREG(st.st_mode):
+            raise CertsError(f"{outdir / name} exists and is not a regular file")
+        if not replace:
+            raise CertsError(f"{outdir / name} exists ({hint})")
+
+
+def _read(dir_fd: int, outdir: Path, name: str) -> bytes:
+    """The contents of regular file ``name`` in the directory, not through a symbolic link."""
+    try:
+        # O_NONBLOCK: a FIFO in its place must not hang the run (a regular file ignores it).
+        fd = os.open(
+            name, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, dir_fd=dir_fd
+        )
+    except FileNotFoundError:
+        raise CertsError(f"{outdir / name} is missing (make a CA with: tp-certs OUTDIR)") from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise CertsError(f"{outdir / name} is a symbolic link: refusing to read it") from None
+        raise CertsError(f"cannot read {outdir / name}: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise CertsError(f"{outdir / name} is not a regular file")
+        return f.read()
+
+
+def _temp_name() -> str:
+    """A fresh hidden name in ``OUTDIR``; no identity name starts with ``.``."""
+    return f".tp-certs-{secrets.token_hex(8)}.tmp"
+
+
+def _stage(dir_fd: int, f: _File) -> str:
+    """Write ``f`` in full and synced under a new, exclusively created name; that name."""
+    tmp = _temp_name()
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+    fd = os.open(tmp, flags, f.mode, dir_fd=dir_fd)
+    try:
+        os.fchmod(fd, f.mode)  # os.open's mode is masked by the umask
+        view = memoryview(f.data)
+        while view:
+            view = view[os.write(fd, view) :]
+        os.fsync(fd)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp, dir_fd=dir_fd)
+        raise
     finally:
         os.close(fd)
+    return tmp
+
+
+def _write_files(dir_fd: int, outdir: Path, files: Sequence[_File], replace: bool) -> None:
+    """Write ``files`` into the directory: all of them, or none.
+
+    Every file is first staged (`_stage`), then put in place: hard-linked to its
+    name, which fails if any entry, even a dangling symbolic link, has it; or,
+    with ``replace``, renamed over the old entry, which replaces the entry
+    itself, never what it points to. Until every file is in place the old
+    entries are kept under hidden names, so a failure or an interruption
+    (Ctrl-C) puts back what was there; only a hard kill in the last steps can
+    leave new and old files side by side, each of them complete.
+
+    Raises
+    ------
+    CertsError
+        A file could not be written, or appeared under a name meanwhile.
+    """
+    hidden: list[str] = []  # our temporary names: none is left behind
+    placed: list[tuple[str, str | None]] = []  # (name, hidden copy of the old entry or None)
+    done = False
+    try:
+        staged = []
+        for f in files:
+            staged.append((f.name, _stage(dir_fd, f)))
+            hidden.append(staged[-1][1])
+        for name, tmp in staged:
+            old: str | None = None
+            if replace:
+                old = _temp_name()
+                try:
+                    os.link(name, old, src_dir_fd=dir_fd, dst_dir_fd=dir_fd, follow_symlinks=False)
+                    hidden.append(old)
+                except FileNotFoundError:
+                    old = None
+                os.replace(tmp, name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+            else:
+                try:
+                    os.link(tmp, name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+                except FileExistsError:
+                    raise CertsError(f"{outdir / name} appeared while writing") from None
+            placed.append((name, old))
+        os.fsync(dir_fd)  # the new names survive a crash too
+        done = True
+    except OSError as exc:
+        raise CertsError(f"cannot write into {outdir}: {exc.strerror or exc}") from None
+    finally:
+        if not done:
+            for name, old in reversed(placed):
+                with contextlib.suppress(OSError):
+                    if old is None:
+                        os.unlink(name, dir_fd=dir_fd)
+                    else:
+                        os.replace(old, name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+        for tmp in hidden:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp, dir_fd=dir_fd)
+
+
+def _load_ca(dir_fd: int, outdir: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """The CA certificate and key in the directory, once they are known to belong together.
+
+    Raises
+    ------
+    CertsError
+        Either is missing, unreadable or a symbolic link; the key is encrypted,
+        not ECDSA, or not the certificate's; the certificate is not a CA's or
+        has expired.
+    """
+    cert_path, key_path = outdir / CA_CERT_FILE, outdir / CA_KEY_FILE
+    cert_pem = _read(dir_fd, outdir, CA_CERT_FILE)
+    key_pem = _read(dir_fd, outdir, CA_KEY_FILE)
+    try:
+        cert = x509.load_pem_x509_certificate(cert_pem)
+    except ValueError:
+        raise CertsError(f"{cert_path} is not a PEM certificate") from None
+    try:
+        key = serialization.load_pem_private_key(key_pem, password=None)
+    except TypeError:
+        raise CertsError(f"{key_path} is encrypted: tp-certs reads unencrypted keys") from None
+    except (ValueError, UnsupportedAlgorithm):
+        raise CertsError(f"{key_path} is not a PEM private key") from None
+    if not isinstance(key, ec.EllipticCurvePrivateKey):
+        raise CertsError(f"{key_path} is not an ECDSA key")
+    if _spki(key.public_key()) != _spki(cert.public_key()):
+        raise CertsError(f"{key_path} does not match {cert_path}")
+    try:
+        is_ca = cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+    except x509.ExtensionNotFound:
+        is_ca = False
+    if not is_ca:
+        raise CertsError(f"{cert_path} is not a CA certificate")
+    expiry = cert.not_valid_after_utc
+    if expiry <= datetime.datetime.now(datetime.UTC):
+        raise CertsError(f"{cert_path} expired on {expiry:%Y-%m-%d}")
+    return cert, key
 
 
 def _settings(value: Any) -> Any:
@@ -241,7 +550,8 @@ def identity_zenoh_config(template: Path, tls_keys: Sequence[str], files: Sequen
     """The json5 text of ``template`` with its TLS file paths set to ``files``.
 
     Only the settings that differ from Zenoh's defaults are written, so the file
-    stays as short as the example it comes from.
+    stays as short as the example it comes from. ``files`` are made absolute but
+    not resolved: a symbolic link among them is not followed.
 
     Raises
     ------
@@ -253,7 +563,7 @@ def identity_zenoh_config(template: Path, tls_keys: Sequence[str], files: Sequen
     except zenoh.ZError as exc:
         raise CertsError(f"{template}: {str(exc).strip().splitlines()[0]}") from None
     for key, path in zip(tls_keys, files, strict=True):
-        conf.insert_json5(f"transport/link/tls/{key}", json.dumps(str(path.resolve())))
+        conf.insert_json5(f"transport/link/tls/{key}", json.dumps(str(path.absolute())))
     default = json.loads(str(zenoh.Config()))
     settings = _changed(_settings(default), _settings(json.loads(str(conf)))) or {}
     settings.pop("id", None)  # every Config draws a random Zenoh id: never pin one
@@ -264,6 +574,38 @@ def identity_zenoh_config(template: Path, tls_keys: Sequence[str], files: Sequen
     return header + json.dumps(settings, indent=2) + "\n"
 
 
+def _identity_names(names: Sequence[str]) -> list[str]:
+    """The file names of the identities ``names``: certificate, key, config of each."""
+    out: list[str] = []
+    for name in names:
+        ident = identity_files(Path(), name)
+        out += [ident.cert.name, ident.key.name, ident.zenoh_config.name]
+    return out
+
+
+def _identity_contents(
+    absdir: Path,
+    name: str,
+    hosts: Sequence[str],
+    ca_cert: x509.Certificate,
+    ca_key: ec.EllipticCurvePrivateKey,
+    days: int,
+) -> list[_File]:
+    """The certificate, key and Zenoh config of identity ``name`` in ``absdir`` (absolute)."""
+    ident = identity_files(absdir, name)
+    cert, key = _issue(name, (*DEFAULT_HOSTS, *hosts), ca_cert, ca_key, days)
+    if name == ROUTER_IDENTITY:
+        template, tls_keys = example_config_path(ROUTER_TEMPLATE), ROUTER_TLS_KEYS
+    else:
+        template, tls_keys = example_config_path(CLIENT_TEMPLATE), CLIENT_TLS_KEYS
+    text = identity_zenoh_config(template, tls_keys, (absdir / CA_CERT_FILE, ident.cert, ident.key))
+    return [
+        _File(ident.cert.name, _cert_pem(cert), PUBLIC_MODE),
+        _File(ident.key.name, _key_pem(key), KEY_MODE),
+        _File(ident.zenoh_config.name, text.encode(), PUBLIC_MODE),
+    ]
+
+
 def generate(
     outdir: Path,
     hosts: Sequence[str] = (),
@@ -271,20 +613,21 @@ def generate(
     days: int = DEFAULT_VALIDITY_DAYS,
     force: bool = False,
 ) -> list[Path]:
-    """Write the CA, and a certificate, key and Zenoh config for each of ``names``.
+    """Write a new CA, and a certificate, key and Zenoh config for each of ``names``.
 
     Parameters
     ----------
     outdir
-        Output directory (created if missing).
+        Output directory (created if missing); see `_open_outdir` for what it
+        must be.
     hosts
         Extra DNS names or IP addresses every certificate is valid for.
     names
-        Identities (certificate common names) to issue.
+        Identities (certificate common names) to issue; see `check_name`.
     days
-        Validity of every certificate (days).
+        Validity of the CA and of every certificate (days).
     force
-        Overwrite existing files; otherwise any existing one is an error and
+        Replace existing files; otherwise any existing one is an error and
         nothing is written.
 
     Returns
@@ -295,54 +638,86 @@ def generate(
     Raises
     ------
     CertsError
-        A file exists (without ``force``), a name is not usable, or a file
-        cannot be written.
+        A file exists (without ``force``), an entry is a symbolic link, a name or
+        ``days`` is not usable, ``outdir`` is not safe, or a file cannot be
+        written.
     """
-    if days <= 0:
-        raise CertsError(f"--days {days}: must be positive")
-    for name in names:
-        if not name or "/" in name or name.startswith("."):
-            raise CertsError(f"identity {name!r}: must be a plain file name")
-        if name == "ca":
-            raise CertsError("identity 'ca' is the certificate authority's file name")
-    ca_cert_path, ca_key_path = outdir / "ca.pem", outdir / "ca-key.pem"
-    idents = [identity_files(outdir, n) for n in dict.fromkeys(names)]
-    targets = [ca_cert_path, ca_key_path]
-    for ident in idents:
-        targets += [ident.cert, ident.key, ident.zenoh_config]
-    if not force:
-        existing = [p for p in targets if p.exists()]
-        if existing:
-            raise CertsError(f"{existing[0]} exists (use --force to overwrite every file)")
-    all_hosts = (*DEFAULT_HOSTS, *hosts)
+    unique = _check_request(names, days)
+    dir_fd = _open_outdir(outdir, create=True)
     try:
-        outdir.mkdir(parents=True, exist_ok=True)
+        _check_entries(
+            dir_fd, outdir, [CA_CERT_FILE, CA_KEY_FILE, *_identity_names(unique)], force, _HINT_FULL
+        )
+        absdir = outdir.resolve()  # outdir itself is no link; only its parents resolve
         ca_cert, ca_key = _make_ca(days)
-        _write(ca_key_path, _key_pem(ca_key), 0o600)
-        _write(ca_cert_path, _cert_pem(ca_cert), 0o644)
-        for ident in idents:
-            cert, key = _issue(ident.name, all_hosts, ca_cert, ca_key, days)
-            _write(ident.key, _key_pem(key), 0o600)
-            _write(ident.cert, _cert_pem(cert), 0o644)
-            if ident.name == ROUTER_IDENTITY:
-                template, tls_keys = example_config_path(ROUTER_TEMPLATE), ROUTER_TLS_KEYS
-            else:
-                template, tls_keys = example_config_path(CLIENT_TEMPLATE), CLIENT_TLS_KEYS
-            text = identity_zenoh_config(template, tls_keys, (ca_cert_path, ident.cert, ident.key))
-            _write(ident.zenoh_config, text.encode(), 0o644)
-    except OSError as exc:
-        raise CertsError(f"cannot write into {outdir}: {exc.strerror or exc}") from None
-    return targets
+        files = [
+            _File(CA_CERT_FILE, _cert_pem(ca_cert), PUBLIC_MODE),
+            _File(CA_KEY_FILE, _key_pem(ca_key), KEY_MODE),
+        ]
+        for name in unique:
+            files += _identity_contents(absdir, name, hosts, ca_cert, ca_key, days)
+        _write_files(dir_fd, outdir, files, replace=force)
+    finally:
+        os.close(dir_fd)
+    return [outdir / f.name for f in files]
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Console script ``tp-certs``."""
-    parser = argparse.ArgumentParser(
-        prog="tp-certs",
-        description="Generate a development CA and a certificate, key and Zenoh config "
-        "for the router, remote, channel and operator.",
-    )
-    parser.add_argument("outdir", metavar="OUTDIR", type=Path, help="output directory")
+def add(
+    outdir: Path,
+    names: Sequence[str],
+    hosts: Sequence[str] = (),
+    days: int = DEFAULT_VALIDITY_DAYS,
+    force: bool = False,
+) -> list[Path]:
+    """Issue a certificate, key and Zenoh config for each of ``names`` from the CA in ``outdir``.
+
+    The CA (``ca.pem``, ``ca-key.pem``) is only read; no other file changes.
+
+    Parameters
+    ----------
+    outdir
+        Directory holding the CA, made by `generate`; the new files go there.
+    names
+        Identities (certificate common names) to issue; see `check_name`.
+    hosts
+        Extra DNS names or IP addresses the new certificates are valid for.
+    days
+        Validity of the new certificates (days), at most up to the CA's expiry.
+    force
+        Replace these identities' files if they exist; otherwise an existing
+        one is an error and nothing is written.
+
+    Returns
+    -------
+    list of Path
+        The files written.
+
+    Raises
+    ------
+    CertsError
+        No name is given, a name or ``days`` is not usable, the CA is missing,
+        mismatched or expired, an identity's file exists (without ``force``) or
+        is a symbolic link, ``outdir`` is not safe, or a file cannot be written.
+    """
+    unique = _check_request(names, days)
+    if not unique:
+        raise CertsError("add: name at least one identity")
+    dir_fd = _open_outdir(outdir, create=False)
+    try:
+        ca_cert, ca_key = _load_ca(dir_fd, outdir)
+        _check_entries(dir_fd, outdir, _identity_names(unique), force, _HINT_ADD)
+        absdir = outdir.resolve()
+        files: list[_File] = []
+        for name in unique:
+            files += _identity_contents(absdir, name, hosts, ca_cert, ca_key, days)
+        _write_files(dir_fd, outdir, files, replace=force)
+    finally:
+        os.close(dir_fd)
+    return [outdir / f.name for f in files]
+
+
+def _add_issue_args(parser: argparse.ArgumentParser, force_help: str) -> None:
+    """The flags both forms share: ``--host``, ``--days``, ``--force``."""
     parser.add_argument(
         "--host",
         action="append",
@@ -351,6 +726,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="extra DNS name or IP address the certificates are valid for (repeatable); "
         "localhost and 127.0.0.1 always are",
     )
+    parser.add_argument("--days", type=int, default=DEFAULT_VALIDITY_DAYS, help="validity (days)")
+    parser.add_argument("--force", action="store_true", help=force_help)
+
+
+def _full_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tp-certs",
+        description="Generate a development CA and a certificate, key and Zenoh config "
+        "for the router, remote, channel and operator.",
+        epilog="tp-certs add OUTDIR NAME... issues more identities from the CA already "
+        "in OUTDIR (see tp-certs add --help); for an OUTDIR named 'add', write ./add.",
+    )
+    parser.add_argument("outdir", metavar="OUTDIR", type=Path, help="output directory")
     parser.add_argument(
         "--name",
         action="append",
@@ -359,17 +747,48 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="issue a certificate for one more identity (repeatable), e.g. a second "
         "operator station; the router's ACL must name it before it may do anything",
     )
-    parser.add_argument("--days", type=int, default=DEFAULT_VALIDITY_DAYS, help="validity (days)")
-    parser.add_argument("--force", action="store_true", help="overwrite existing files")
-    args = parser.parse_args(argv)
+    _add_issue_args(parser, "overwrite existing files (a new CA: reissue every host's files)")
+    return parser
+
+
+def _add_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tp-certs add",
+        description="Issue a certificate, key and Zenoh config for each NAME from the CA "
+        "in OUTDIR (ca.pem, ca-key.pem), changing no other file.",
+    )
+    parser.add_argument("outdir", metavar="OUTDIR", type=Path, help="directory with the CA")
+    parser.add_argument(
+        "names",
+        metavar="NAME",
+        nargs="+",
+        help="identity (certificate common name) to issue; the router's ACL must name it "
+        "before it may do anything",
+    )
+    _add_issue_args(parser, "replace these identities' files (only theirs)")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script ``tp-certs``: ``tp-certs OUTDIR ...`` or ``tp-certs add OUTDIR NAME...``."""
+    args_in = list(sys.argv[1:] if argv is None else argv)
     try:
-        written = generate(
-            args.outdir,
-            hosts=args.host,
-            names=(*IDENTITIES, *args.name),
-            days=args.days,
-            force=args.force,
-        )
+        # "add" is dispatched by hand: an argparse subcommand would make the
+        # original ``tp-certs OUTDIR`` form parse OUTDIR as a command name.
+        if args_in[:1] == ["add"]:
+            args = _add_parser().parse_intermixed_args(args_in[1:])
+            written = add(
+                args.outdir, args.names, hosts=args.host, days=args.days, force=args.force
+            )
+        else:
+            args = _full_parser().parse_args(args_in)
+            written = generate(
+                args.outdir,
+                hosts=args.host,
+                names=(*IDENTITIES, *args.name),
+                days=args.days,
+                force=args.force,
+            )
     except CertsError as exc:
         print(f"tp-certs: {exc}", file=sys.stderr)
         return EXIT_USAGE
