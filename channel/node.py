@@ -34,6 +34,17 @@ Decisions made here:
   robot's current models (JSON); a query with a JSON payload such as
   ``{"downlink": {"delay": {"model": "constant", "mean_s": 0.2}}}`` replaces
   them. A bad request gets an error reply naming the problem and changes nothing.
+* The control plane cannot starve the data plane (:class:`ControlPlane`):
+  configuration queries are admitted in Zenoh's thread by a token bucket per
+  requester and one for all (``[channel.control]``), and answered on a thread
+  of their own, never on the forwarding or release path. A refused query gets
+  an error reply at once (``rate limited``, or ``busy`` when the queue of
+  admitted ones is full). Zenoh 1.x does not tell a queryable who asked: the
+  requester is the session the query's ``source_info`` names, when the querier
+  sets it, else one anonymous requester; the shared bucket bounds the total
+  whoever asks. A request that changes nothing (the same bytes as one already
+  found to change nothing) is answered from a cache without touching the
+  links, whose FIFO and bandwidth state a real change resets.
 """
 
 from __future__ import annotations
@@ -41,6 +52,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import queue
 import sys
 import threading
 import time
@@ -54,8 +66,17 @@ import zenoh
 from channel.delays import DelayModel
 from channel.impairments import LossModel
 from channel.scheduler import ReleaseStats, Scheduler
+from tp_common.bounded import LruDict
 from tp_common.cli import StopFlag
-from tp_common.config import ConfigError, LinkConfig, RunConfig, as_table, with_channel_update
+from tp_common.config import (
+    ConfigError,
+    ControlConfig,
+    LinkConfig,
+    RunConfig,
+    as_table,
+    with_channel_update,
+)
+from tp_common.ratelimit import KeyedBuckets, LogThrottle
 from tp_common.session import open_session
 from tp_common.wire import OPERATOR, REMOTE, Keys
 
@@ -78,6 +99,12 @@ DIRECTIONS = (("downlink", REMOTE, OPERATOR), ("uplink", OPERATOR, REMOTE))
 GIL_SWITCH_INTERVAL_S = 0.5e-3
 #: Largest configuration request read (bytes); larger ones are refused unread.
 MAX_REQUEST_BYTES = 64 * 1024
+#: Admitted configuration queries waiting for the control thread; beyond, "busy".
+CONTROL_QUEUE = 32
+#: Requests remembered as changing nothing, per robot.
+NOOP_CACHE = 64
+#: The requester of a query that does not say who it is.
+ANONYMOUS = "anonymous"
 
 
 @dataclass
@@ -269,6 +296,14 @@ class ConfigService:
         self._lock = threading.Lock()
         self.updates = 0
         self.refused = 0
+        #: Valid requests that changed nothing (answered from the cache or not).
+        self.unchanged = 0
+        #: Requests refused before they were read (rate limit, full queue).
+        self.limited = 0
+        self._current_json = json.dumps(self.current())
+        # Request bytes known to change nothing in the current models; emptied
+        # whenever the models change.
+        self._noops: LruDict[bytes, bool] = LruDict(NOOP_CACHE)
 
     def current(self) -> dict[str, object]:
         """The links' configurations as JSON-able tables."""
@@ -277,8 +312,11 @@ class ConfigService:
     def handle(self, request_bytes: bytes) -> tuple[bool, str]:
         """Answer one request: ``(True, current models as JSON)`` for an empty one or a
         valid update (applied), ``(False, reason)`` for a bad one (nothing changed)."""
-        if not request_bytes:
-            return True, json.dumps(self.current())
+        with self._lock:
+            if not request_bytes or self._noops.get(request_bytes):
+                if request_bytes:
+                    self.unchanged += 1
+                return True, self._current_json
         try:
             if len(request_bytes) > MAX_REQUEST_BYTES:
                 raise ValueError(f"the request is larger than {MAX_REQUEST_BYTES} bytes")
@@ -294,10 +332,16 @@ class ConfigService:
                 raise ValueError("trace_file can be set only in the channel's own config file")
             with self._lock:
                 new = with_channel_update(self._cfg, request)
+                if new.channel == self._cfg.channel:
+                    self.unchanged += 1
+                    self._noops.put(request_bytes, True)
+                    return True, self._current_json
                 self._cfg = new
                 for name, link in self._links.items():
                     link.reconfigure(getattr(new.channel, name))
                 self.updates += 1
+                self._noops.clear()
+                self._current_json = json.dumps(self.current())
         except (ValueError, ConfigError, RecursionError, TypeError, ArithmeticError) as exc:
             # JSONDecodeError and UnicodeDecodeError are ValueErrors; a deeply
             # nested request exhausts the parser's recursion. The configuration
@@ -316,12 +360,99 @@ class ConfigService:
             log.debug("refused a reconfiguration: %s", reason)
             return False, reason
         log.info("reconfigured: %s", json.dumps(request))
-        return True, json.dumps(self.current())
+        return True, self._current_json
 
     def summary(self) -> dict[str, int]:
-        """Requests applied and refused."""
+        """Requests applied, refused as bad, that changed nothing, and refused unread."""
         with self._lock:
-            return {"updates": self.updates, "refused": self.refused}
+            return {
+                "updates": self.updates,
+                "refused": self.refused,
+                "unchanged": self.unchanged,
+                "limited": self.limited,
+            }
+
+    def count_limited(self) -> None:
+        """Count one request refused unread (rate limit or full queue)."""
+        with self._lock:
+            self.limited += 1
+
+
+def requester_of(query: zenoh.Query) -> str:
+    """Who asked, as far as Zenoh says: the session named by the query's
+    ``source_info`` (set by the querier, so self-declared), else :data:`ANONYMOUS`."""
+    try:
+        info = query.source_info
+    except Exception:  # an unstable API: its absence must not refuse every query
+        return ANONYMOUS
+    return str(info.source_id.zid) if info is not None else ANONYMOUS
+
+
+class ControlPlane:
+    """Admits, queues and answers configuration queries away from the data path.
+
+    ``submit`` runs in Zenoh's thread and costs microseconds: a token-bucket
+    check, then either an error reply or a hand-off to the control thread, which
+    reads, applies and answers the request.
+
+    Parameters
+    ----------
+    cfg : the rate limits.
+    """
+
+    def __init__(self, cfg: ControlConfig) -> None:
+        self._buckets = KeyedBuckets(cfg.requests_per_s, cfg.burst, cfg.total_requests_per_s)
+        self._queue: queue.Queue[tuple[zenoh.Query, ConfigService, str] | None] = queue.Queue(
+            CONTROL_QUEUE
+        )
+        self._warn = LogThrottle(log)
+        self._thread = threading.Thread(target=self._serve, name="channel-control", daemon=True)
+        self._thread.start()
+
+    def submit(self, query: zenoh.Query, service: ConfigService, reply_key: str) -> None:
+        """Admit one query for ``service`` (answered on ``reply_key``) or refuse it."""
+        who = requester_of(query)
+        now = time.monotonic()
+        if not self._buckets.take(who, now):
+            self._refuse(query, service, who, now, "rate limited: too many channel/config requests")
+            return
+        try:
+            self._queue.put_nowait((query, service, reply_key))
+        except queue.Full:
+            self._refuse(query, service, who, now, "busy: too many channel/config requests queued")
+
+    def _refuse(
+        self, query: zenoh.Query, service: ConfigService, who: str, now: float, reason: str
+    ) -> None:
+        service.count_limited()
+        query.reply_err(reason)
+        self._warn.log(logging.WARNING, who, now, "refused a configuration query from %s: %s",
+                       who, reason)  # fmt: skip
+
+    def _serve(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            query, service, reply_key = item
+            del item
+            # Leaving the context finalises the query: the querier learns that no
+            # more replies come (else it waits for its timeout).
+            with query:
+                try:
+                    payload = query.payload
+                    ok, text = service.handle(payload.to_bytes() if payload is not None else b"")
+                    if ok:
+                        query.reply(reply_key, text)
+                    else:
+                        query.reply_err(text)
+                except zenoh.ZError as exc:  # the querier gave up (timeout) or left
+                    log.debug("could not answer a configuration query: %s", exc)
+
+    def close(self) -> None:
+        """Stop the control thread once the queries already admitted are answered."""
+        self._queue.put(None)
+        self._thread.join(5.0)
 
 
 class RobotChannel:
@@ -366,6 +497,7 @@ class Channel:
         self._cfg = cfg
         self._ns = cfg.zenoh.namespace
         self._scheduler = Scheduler()
+        self._control = ControlPlane(cfg.channel.control)
         self._lock = threading.Lock()
         self.robots: dict[str, RobotChannel] = {}
         #: Messages of robots beyond :data:`MAX_ROBOTS`, dropped.
@@ -446,14 +578,8 @@ class Channel:
     def _answerer(self, rc: RobotChannel) -> Callable[[zenoh.Query], None]:
         return lambda query: self._answer(query, rc)
 
-    @staticmethod
-    def _answer(query: zenoh.Query, rc: RobotChannel) -> None:
-        payload = query.payload
-        ok, text = rc.config.handle(payload.to_bytes() if payload is not None else b"")
-        if ok:
-            query.reply(f"{rc.keys.root}/channel/config", text)
-        else:
-            query.reply_err(text)
+    def _answer(self, query: zenoh.Query, rc: RobotChannel) -> None:
+        self._control.submit(query, rc.config, f"{rc.keys.root}/channel/config")
 
     def publish_stats(self) -> None:
         """Publish every robot's counters on ``<ns>/<robot>/channel/stats``."""
@@ -470,6 +596,7 @@ class Channel:
         """Stop receiving and answering; messages not yet due are discarded."""
         for decl in self._decls:
             decl.undeclare()
+        self._control.close()
         self._scheduler.close()
         for rc in self.robots.values():
             rc.close()

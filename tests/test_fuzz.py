@@ -78,8 +78,9 @@ CLEAR_SETTLE_S = 0.2
 ECHO_TIMEOUT_S = 5.0
 #: Time given to the operator to work through its queued messages (s).
 OPERATOR_DRAIN_S = 1.0
-#: Configuration queries in flight at once.
-QUERY_WINDOW = 64
+#: Configuration queries in flight at once (fewer than the channel queues: every
+#: one must reach its parser, not be refused as "busy").
+QUERY_WINDOW = 24
 #: How long the valid e-stop is held while fuzzing (s).
 ESTOP_HOLD_S = 2.0
 
@@ -637,7 +638,11 @@ def test_channel_config_refuses_fuzzed_requests_and_keeps_forwarding(
         write_config(
             tmp_path / "ch.toml",
             f'[zenoh]\nendpoint = "{endpoint}"\n'
-            '[channel.downlink.delay]\nmodel = "constant"\nmean_s = 0.005\n',
+            '[channel.downlink.delay]\nmodel = "constant"\nmean_s = 0.005\n'
+            # The parser is under test here, not the rate limit (test_control_plane):
+            # every request must reach it.
+            "[channel.control]\nrequests_per_s = 1e9\nburst = 1000000000\n"
+            "total_requests_per_s = 1e9\n",
         )
     )
     channel = start("channel", "--config", cfg)
@@ -703,7 +708,12 @@ def test_channel_config_refuses_fuzzed_requests_and_keeps_forwarding(
         before["uplink"]["delay"]["mean_s"] = valid_means[(n_valid - 1) % 2]
         assert after == before
         stats = _latest_stats(session)
-        assert stats["config"] == {"updates": n_valid, "refused": N_BAD}
+        assert stats["config"] == {
+            "updates": n_valid,
+            "refused": N_BAD,
+            "unchanged": 0,
+            "limited": 0,
+        }
         # The valid traffic went through meanwhile, none lost.
         assert len(poses) == sent_poses[0] and sorted(poses) == list(range(sent_poses[0]))
     finally:

@@ -324,12 +324,28 @@ class LinkConfig:
 
 
 @dataclass(frozen=True)
+class ControlConfig:
+    """Limits on the channel's control plane (``channel/config`` requests)."""
+
+    #: Sustained requests a second from one requester, and its burst.
+    requests_per_s: float
+    burst: int
+    #: Sustained requests a second from all requesters together.
+    total_requests_per_s: float
+
+    def validate(self) -> None:
+        _positive(self, "requests_per_s", "burst", "total_requests_per_s")
+
+
+@dataclass(frozen=True)
 class ChannelConfig:
-    """The channel process: both directions and the seed of its randomness."""
+    """The channel process: both directions, its control plane and the seed of its
+    randomness."""
 
     seed: int
     uplink: LinkConfig
     downlink: LinkConfig
+    control: ControlConfig
 
 
 @dataclass(frozen=True)
@@ -685,6 +701,7 @@ __all__ = [
     "BoxConfig",
     "ChannelConfig",
     "ConfigError",
+    "ControlConfig",
     "DelayConfig",
     "EstimatorConfig",
     "LinkConfig",
