@@ -176,7 +176,7 @@ def run(rate_hz: float, flood_s: float, peer: bool) -> dict[str, object]:
             if p is not None:
                 p.send_signal(signal.SIGINT)
                 p.communicate(timeout=30)
-        op_out, op_err = operator.communicate()
+        _, op_err = operator.communicate()
         files = list((tmp / "runs").glob("*/metrics.json"))
         if not files:
             raise SystemExit(f"the operator wrote no metrics: {op_err[-2000:]}")
