@@ -63,8 +63,6 @@ import msgpack
 import numpy as np
 import zenoh
 
-from channel.delays import DelayModel
-from channel.impairments import LossModel
 from channel.scheduler import ReleaseStats, Scheduler
 from tp_common.bounded import LruDict
 from tp_common.cli import StopFlag
@@ -76,6 +74,8 @@ from tp_common.config import (
     as_table,
     with_channel_update,
 )
+from tp_common.model.delays import DelayModel
+from tp_common.model.loss import LossModel
 from tp_common.ratelimit import KeyedBuckets, LogThrottle
 from tp_common.session import open_session
 from tp_common.wire import OPERATOR, REMOTE, Keys

@@ -41,20 +41,19 @@ import numpy as np
 import zenoh
 
 from estimator.base import Estimator
-from estimator.factory import make_estimators
 from operator_site.display import Display
+from operator_site.estimators import make_estimators
 from operator_site.metrics import format_table, interpolate_truth, pose_errors
-from operator_site.offline import Trajectory
 from operator_site.roundtrip import CommandTimeline
 from operator_site.sources import CommandSource, make_source
-from operator_site.trajectory import write_trajectory
 from operator_site.views import Views
-from remote_site.safety import DriveLimiter
-from remote_site.world import ScriptedPath
 from tp_common.cli import StopFlag
 from tp_common.config import RunConfig
+from tp_common.model.drive import DriveLimiter
+from tp_common.model.room import ScriptedPath
 from tp_common.session import open_session
 from tp_common.timing import RateLoop
+from tp_common.trajectory import Trajectory, write_trajectory
 from tp_common.wire import (
     OPERATOR,
     BadMessages,

@@ -30,10 +30,10 @@ from collections import deque
 
 import numpy as np
 
-from channel.delays import DelayModel
 from estimator import motion
-from remote_site.safety import DriveLimiter
 from tp_common.config import RobotConfig
+from tp_common.model.delays import DelayModel
+from tp_common.model.drive import DriveLimiter
 
 #: Realised uplink delays the estimate is the median of.
 DELAY_WINDOW = 250

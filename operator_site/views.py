@@ -2,8 +2,8 @@
 
 The operator keeps its own copy of the room the robot drives in (walls and
 furniture from the same configuration; not the people, whom it cannot know) and
-renders, with the robot's own renderer (:class:`remote_site.camera.Renderer`,
-in a child process, as the robot's camera), what the head camera would see from
+renders, with the robot's own renderer (:mod:`tp_common.model.render`, in a
+child process, as the robot's camera), what the head camera would see from
 a pose:
 
 * the **predicted view**: from the AS-EKF pose now, at ``view_rate_hz``: the
@@ -22,9 +22,9 @@ import logging
 
 import numpy as np
 
-from remote_site.camera import CameraWorker, FrameRequest
-from remote_site.robot_model import camera_pose
 from tp_common.config import RunConfig
+from tp_common.model.render import FrameRequest, RenderWorker
+from tp_common.model.robot import camera_pose
 
 log = logging.getLogger("tp-operator")
 
@@ -53,7 +53,7 @@ class Views:
         self._robot = cfg.robot
         self.width = cfg.remote.camera_width_px
         self.height = cfg.remote.camera_height_px
-        self._worker = CameraWorker(known, publish=False)
+        self._worker = RenderWorker(known)
         self.errors_delayed: list[float] = []
         self.errors_asekf: list[float] = []
 

@@ -1,313 +1,50 @@
-"""The robot's head camera: RGB frames of the room from pybullet's TinyRenderer.
+"""The robot's head camera: frames of the room rendered in a child process
+(:mod:`tp_common.model.render`) that publishes them itself on
+``<ns>/<robot>/remote/out/camera``.
 
-Rendering a 160 x 120 frame of the room takes a few milliseconds and pybullet
-holds Python's GIL throughout (measured: a render thread stalls the control
-loop's thread for the whole render), so neither rendering in the 500 Hz loop nor
-in a thread keeps its timing. The frames are rendered in a child process instead
-(:class:`CameraWorker`) with its own pybullet client and its own copy of the
-room, built from the same configuration: the loop sends it the camera's pose and
-the simulation time (people are a function of time), the child renders and
-publishes the frame, and the loop learns a few steps later, without waiting,
-that the camera is free again.
-
-Freshness: at most one frame is in flight. When a frame is due while the
-previous one is still being rendered, the new one is skipped and counted, never
-queued: a late camera shows the newest scene it can, not a backlog.
-
-The robot's own body is not drawn: from the head camera it is out of view.
+The child has its own Zenoh session, so not even the 57 kB payload of a frame
+passes through the control loop's process. Freshness: at most one frame is in
+flight; a frame due while the previous one is still being rendered is skipped
+and counted, never queued.
 """
 
 from __future__ import annotations
 
-import logging
-import os
-import select
-import signal
-import socket
-import subprocess
 import sys
 from contextlib import ExitStack
-from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
-import numpy as np
-import pybullet as p
-import pybullet_data
-
-from remote_site.world import World
-from tp_common.config import RemoteConfig, RunConfig
+from tp_common.config import RunConfig
+from tp_common.model.render import FrameRequest, FrameSink, RenderReply, RenderWorker, serve
 from tp_common.session import open_session
 from tp_common.wire import REMOTE, CameraFrame, Keys, encode_camera
 
-log = logging.getLogger("tp-remote")
 
-#: Near and far clipping planes (m): the camera's own housing ends 1 cm ahead of it,
-#: and the room is a few metres across.
-NEAR_M = 0.05
-FAR_M = 30.0
-#: Nice value of the renderer process where SCHED_IDLE is not available.
-RENDERER_NICE = 10
-#: Direction of the light (world frame): from above, slanting towards +x and +y.
-LIGHT_DIRECTION = (1.0, 0.5, 3.0)
+class CameraWorker(RenderWorker):
+    """The robot's camera: a :class:`RenderWorker` whose child publishes the frames."""
+
+    CHILD_MODULE = "remote_site.camera"
 
 
-@dataclass(frozen=True)
-class FrameRequest:
-    """What the camera sees at one simulation step.
+def publisher(cfg: RunConfig, stack: ExitStack) -> FrameSink:
+    """The child's sink: a Zenoh session of the robot's that publishes each frame."""
+    session = open_session(cfg.zenoh, "remote")
+    stack.callback(session.close)
+    pub = session.declare_publisher(
+        Keys(cfg.zenoh.namespace, cfg.zenoh.robot_id).out(REMOTE, "camera")
+    )
+    w, h = cfg.remote.camera_width_px, cfg.remote.camera_height_px
 
-    Attributes
-    ----------
-    step : int
-        Simulation step.
-    stamp_ns : int
-        ``time.time_ns()`` when the scene was taken.
-    time_s : float
-        Simulation time (s): where the people are.
-    position_m : tuple of float
-        Camera position in the world (m).
-    orientation : tuple of float
-        Camera orientation quaternion ``(x, y, z, w)``; it looks along its +x, z up.
-    """
+    def publish(reqs: list[FrameRequest], images: list[bytes]) -> None:
+        for req, data in zip(reqs, images, strict=True):
+            # seq is the step: increasing, and the same frame never goes out twice.
+            pub.put(encode_camera(CameraFrame(req.step, req.stamp_ns, req.step, w, h, data)))
 
-    step: int
-    stamp_ns: int
-    time_s: float
-    position_m: tuple[float, float, float]
-    orientation: tuple[float, float, float, float]
-
-
-class Renderer:
-    """Renders the camera's view of the configured room in its own pybullet client.
-
-    Parameters
-    ----------
-    remote : RemoteConfig
-        The camera's size (pixels) and vertical field of view (deg), and the room.
-    """
-
-    def __init__(self, remote: RemoteConfig) -> None:
-        self.width = remote.camera_width_px
-        self.height = remote.camera_height_px
-        self._cid: int = p.connect(p.DIRECT)
-        if self._cid < 0:
-            raise RuntimeError("pybullet could not open a DIRECT client for the camera")
-        self._connected = True
-        cid = self._cid
-        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
-        p.loadURDF("plane.urdf", useFixedBase=True, physicsClientId=cid)
-        self._world = World(remote.room, cid)
-        self._projection = p.computeProjectionMatrixFOV(
-            remote.camera_fov_deg, self.width / self.height, NEAR_M, FAR_M, physicsClientId=cid
-        )
-
-    def render(self, req: FrameRequest) -> bytes:
-        """The frame ``req`` asks for: ``height`` rows of ``width`` RGB pixels, top row first."""
-        cid = self._cid
-        self._world.place_people(req.time_s)
-        m = p.getMatrixFromQuaternion(req.orientation)
-        # Columns of the rotation matrix: the camera's x (optical axis) and z (up).
-        forward = (m[0], m[3], m[6])
-        up = (m[2], m[5], m[8])
-        eye = req.position_m
-        target = (eye[0] + forward[0], eye[1] + forward[1], eye[2] + forward[2])
-        view = p.computeViewMatrix(eye, target, up, physicsClientId=cid)
-        _, _, rgba, _, _ = p.getCameraImage(
-            self.width,
-            self.height,
-            view,
-            self._projection,
-            lightDirection=LIGHT_DIRECTION,
-            shadow=0,
-            renderer=p.ER_TINY_RENDERER,
-            flags=p.ER_NO_SEGMENTATION_MASK,
-            physicsClientId=cid,
-        )
-        pixels = np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)
-        return pixels[:, :, :3].tobytes()
-
-    def close(self) -> None:
-        """Disconnect the renderer's client; calling it again does nothing."""
-        if self._connected:
-            self._connected = False
-            p.disconnect(physicsClientId=self._cid)
-
-
-def _serve(conn: Connection) -> None:
-    """The child process: render each request received on ``conn``.
-
-    The first message is ``(cfg, publish)``: the :class:`RunConfig`, and whether
-    frames are published on the camera topic (the remote's camera) or sent back
-    (the operator's views of the known room). Then come requests, each a
-    :class:`FrameRequest` or a list of them rendered together, answered with
-    ``("frame", step, images)`` once done (``images`` empty when published), and
-    ``None`` to stop.
-    """
-    # A Ctrl-C in a terminal reaches the whole process group; the parent decides
-    # when the camera stops.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # When the two compete for a core, the control loop comes first: SCHED_IDLE
-    # runs the renderer only on a core nothing else wants, and any waking thread
-    # preempts it at once (a nice value alone left 5 ms stalls of the loop). The
-    # threads Zenoh starts below inherit it.
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):  # not Linux
-        os.nice(RENDERER_NICE)
-    try:
-        cfg, publish = conn.recv()
-    except EOFError:
-        return
-    keys = Keys(cfg.zenoh.namespace, cfg.zenoh.robot_id)
-    with ExitStack() as stack:
-        renderer = Renderer(cfg.remote)
-        stack.callback(renderer.close)
-        pub = None
-        if publish:
-            session = open_session(cfg.zenoh, "remote")
-            stack.callback(session.close)
-            pub = session.declare_publisher(keys.out(REMOTE, "camera"))
-        w, h = renderer.width, renderer.height
-        conn.send(("ready",))
-        while True:
-            try:
-                msg = conn.recv()
-            except EOFError:  # the parent is gone
-                return
-            if msg is None:
-                return
-            reqs: list[FrameRequest] = msg if isinstance(msg, list) else [msg]
-            images = [renderer.render(req) for req in reqs]
-            if pub is not None:
-                for req, data in zip(reqs, images, strict=True):
-                    # seq is the step: increasing, and the same frame never goes out twice.
-                    frame = CameraFrame(req.step, req.stamp_ns, req.step, w, h, data)
-                    pub.put(encode_camera(frame))
-                images = []
-            conn.send(("frame", reqs[0].step, images))
-
-
-@dataclass(frozen=True)
-class RenderReply:
-    """A finished request: the ``step`` of its (first) frame and, when the
-    worker sends frames back, the RGB bytes of each frame asked for."""
-
-    step: int
-    images: list[bytes]
-
-
-class CameraWorker:
-    """Renders camera frames in a child process; never blocks the caller.
-
-    The remote's camera (``publish=True``): the child has its own Zenoh session
-    and publishes the frames on ``<ns>/<robot>/remote/out/camera`` itself, so not
-    even the 57 kB payload of a frame passes through the control loop's process.
-    The operator's views (``publish=False``): the frames come back in
-    :meth:`poll`'s reply.
-
-    Parameters
-    ----------
-    cfg : RunConfig
-        The run: camera settings and the room (the child builds its own copy of
-        it), and the Zenoh settings to publish with.
-    publish : bool
-        Publish the frames (True) or send them back (False).
-
-    Attributes
-    ----------
-    frames, skipped : int
-        Frames published, and frames skipped because the previous one was unfinished.
-    """
-
-    #: How long :meth:`close` waits for the child to end before killing it (s).
-    STOP_TIMEOUT_S = 5.0
-
-    def __init__(self, cfg: RunConfig, *, publish: bool = True) -> None:
-        # A fresh interpreter (``python -m remote_site.camera``), not a fork: nothing
-        # is inherited from a parent that has pybullet clients and Zenoh's threads,
-        # and unlike multiprocessing's "spawn" it does not re-import the parent's
-        # main module. The two talk over a private socket pair.
-        mine, theirs = socket.socketpair()
-        self._proc = subprocess.Popen(
-            [sys.executable, "-m", "remote_site.camera", str(theirs.fileno())],
-            pass_fds=(theirs.fileno(),),
-            stdin=subprocess.DEVNULL,
-        )
-        theirs.close()
-        self._conn = Connection(mine.detach())
-        self._conn.send((cfg, publish))
-        # One poll object for the whole run: Connection.poll builds a selector at
-        # every call, which costs more than the rest of a step's camera work.
-        self._poller = select.poll()
-        self._poller.register(self._conn.fileno(), select.POLLIN)
-        self._busy = True  # until the child says it is ready
-        self._started = False
-        self._alive = True
-        self.frames = 0
-        self.skipped = 0
-
-    @property
-    def ready(self) -> bool:
-        """Whether the renderer is up and idle."""
-        return self._alive and not self._busy
-
-    def _gone(self) -> None:
-        self._alive = False
-        log.warning("camera: the renderer process ended; no more frames")
-
-    def poll(self, wait_s: float = 0.0) -> RenderReply | None:
-        """The request finished since the last call, if any within ``wait_s`` (s)."""
-        if not (self._alive and self._busy and self._poller.poll(wait_s * 1e3)):
-            return None
-        try:
-            msg = self._conn.recv()
-        except (EOFError, OSError):
-            self._gone()
-            return None
-        self._busy = False
-        if msg[0] == "ready":
-            self._started = True
-            return None
-        self.frames += 1
-        return RenderReply(int(msg[1]), list(msg[2]))
-
-    def request(self, req: FrameRequest | list[FrameRequest]) -> bool:
-        """Ask for a frame (or several, rendered together); skip it (and count it)
-        if the renderer is busy or not up yet."""
-        if not self.ready:
-            self.skipped += 1
-            return False
-        try:
-            self._conn.send(req)
-        except OSError:
-            self._gone()
-            return False
-        self._busy = True
-        return True
-
-    def wait_started(self, timeout_s: float) -> bool:
-        """Wait up to ``timeout_s`` (s) for the renderer to be up; whether it is."""
-        if not self._started:
-            self.poll(timeout_s)
-        return self._started and self._alive
-
-    def close(self) -> None:
-        """Stop the child process; calling it again does nothing."""
-        if self._conn.closed:
-            return
-        try:
-            self._conn.send(None)
-        except OSError:
-            pass
-        try:
-            self._proc.wait(self.STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
-        self._conn.close()
+    return publish
 
 
 if __name__ == "__main__":
-    _serve(Connection(int(sys.argv[1])))
+    serve(Connection(int(sys.argv[1])), publisher)
 
 
-__all__ = ["CameraWorker", "FrameRequest", "RenderReply", "Renderer"]
+__all__ = ["CameraWorker", "FrameRequest", "RenderReply"]

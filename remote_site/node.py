@@ -25,11 +25,11 @@ import numpy as np
 import zenoh
 
 from remote_site.camera import CameraWorker, FrameRequest
+from remote_site.collisions import CollisionCounter
 from remote_site.noise import NormalBlocks
 from remote_site.odometry import Odometer
 from remote_site.safety import CommandGate
 from remote_site.sim import RobotSim
-from remote_site.world import CollisionCounter
 from tp_common.cli import StopFlag
 from tp_common.config import RunConfig
 from tp_common.session import open_session

@@ -7,7 +7,7 @@ The robot is driven like a real differential-drive base: a body command
 configuration, and the simulated robot, whose wheels and track may differ from
 nominal, does whatever physics makes of those wheel speeds.
 
-Given a room (:class:`~remote_site.world.World`), the simulation also moves its
+Given a room (:class:`~tp_common.model.room.World`), the simulation also moves its
 people with simulation time and reports what the robot touches.
 """
 
@@ -20,7 +20,8 @@ import tempfile
 import pybullet as p
 import pybullet_data
 
-from remote_site.robot_model import (
+from tp_common.config import RobotConfig, RoomConfig
+from tp_common.model.robot import (
     CAMERA_LINK,
     FRONT_CASTER_LINK,
     LEFT_WHEEL_JOINT,
@@ -29,8 +30,7 @@ from remote_site.robot_model import (
     rest_pitch_rad,
     robot_urdf,
 )
-from remote_site.world import World
-from tp_common.config import RobotConfig, RoomConfig
+from tp_common.model.room import World
 
 #: Torque limit of each wheel motor (N m). It lets the 16 kg robot accelerate at
 #: about 4.7 m/s², well above the driver's limits, so the motors track any rate-limited

@@ -20,10 +20,10 @@ from conftest import start, write_config, zenoh_client
 from scipy import stats
 
 from channel.__main__ import robot_ids
-from channel.delays import DELAY_MODELS, DelayModel, TraceDelay, make_delay
-from channel.impairments import make_loss
 from channel.node import Impairer, link_rngs
 from tp_common.config import ConfigError, LinkConfig, parse_config
+from tp_common.model.delays import DELAY_MODELS, DelayModel, TraceDelay, make_delay
+from tp_common.model.loss import make_loss
 
 N_SAMPLES = 20000
 

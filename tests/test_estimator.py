@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from channel.delays import ConstantDelay, GammaDelay, GaussianDelay, make_delay
 from estimator import (
     AsEkf,
     AsEkfPmf,
@@ -23,12 +22,13 @@ from estimator import (
     pmf_from_cdf,
     pmf_from_samples,
 )
-from estimator.factory import make_estimators
 from estimator.reference import DenseAsEkf
+from operator_site.estimators import make_estimators
 from operator_site.metrics import pose_errors
-from operator_site.offline import late_measurements, run_estimators, simulate_trajectory
 from operator_site.paths import raster_path
 from tp_common.config import load_config
+from tp_common.model.delays import ConstantDelay, GammaDelay, GaussianDelay, make_delay
+from tp_lab.offline import late_measurements, run_estimators, simulate_trajectory
 
 DT = 1.0 / 500.0
 Q = motion.process_noise(1e-4, 1e-4, DT)

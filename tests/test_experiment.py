@@ -10,9 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from operator_site import experiment as ex
-from operator_site.offline import Trajectory
-from operator_site.trajectory import TrajectoryError, read_trajectory, write_trajectory
+from tp_common.trajectory import Trajectory, TrajectoryError, read_trajectory, write_trajectory
+from tp_lab import experiment as ex
 
 SMALL = """
 [experiment]
@@ -42,7 +41,7 @@ std_steps = 10
 
 def _run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "operator_site.experiment", *args],
+        [sys.executable, "-m", "tp_lab.experiment", *args],
         capture_output=True, text=True, timeout=300, cwd=cwd,
     )  # fmt: skip
 

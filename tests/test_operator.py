@@ -20,12 +20,12 @@ import pytest
 import zenoh
 from conftest import start, write_config, zenoh_client
 
-from channel.delays import ConstantDelay
 from estimator import motion
 from operator_site.roundtrip import MEDIAN_EVERY, MIN_ECHOES, CommandTimeline
 from operator_site.sources import KeyboardSource, WaypointSource, read_waypoints
-from remote_site.safety import DriveLimiter
 from tp_common.config import ConfigError, load_config
+from tp_common.model.delays import ConstantDelay
+from tp_common.model.drive import DriveLimiter
 from tp_common.wire import Pose, decode_cmd_vel, decode_pose
 
 DT = 0.002

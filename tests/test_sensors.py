@@ -16,13 +16,14 @@ import pytest
 import zenoh
 from conftest import start, write_config
 
-from remote_site.camera import CameraWorker, FrameRequest, Renderer
+from remote_site.camera import CameraWorker
 from remote_site.node import Schedule
 from remote_site.noise import NormalBlocks
 from remote_site.odometry import Odometer
-from remote_site.robot_model import actual_geometry
 from remote_site.sim import RobotSim
 from tp_common.config import ConfigError, RunConfig, load_config, parse_config
+from tp_common.model.render import FrameRequest, Renderer
+from tp_common.model.robot import actual_geometry
 from tp_common.wire import (
     CameraFrame,
     Collision,

@@ -11,9 +11,9 @@ import pybullet as p
 import pytest
 
 from estimator import motion
-from remote_site.robot_model import CAMERA_LINK, actual_geometry, robot_urdf
 from remote_site.sim import RobotSim
 from tp_common.config import RobotConfig, load_config
+from tp_common.model.robot import CAMERA_LINK, actual_geometry, robot_urdf
 
 DT_S = 1.0 / 500.0
 

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import pytest
 
-from remote_site.robot_model import actual_geometry
 from remote_site.umbmark import (
     Errors,
     first_order_errors,
@@ -25,6 +24,7 @@ from remote_site.umbmark import (
     square_return,
 )
 from tp_common.config import RobotConfig, RunConfig, load_config
+from tp_common.model.robot import actual_geometry
 
 SIDE_M = 4.0
 

@@ -9,8 +9,8 @@ import pybullet as p
 import pytest
 
 from operator_site.paths import raster_path
+from remote_site.collisions import CollisionCounter
 from remote_site.sim import PEOPLE_PERIOD_S, RobotSim
-from remote_site.world import CollisionCounter, ScriptedPath
 from tp_common.config import (
     BoxConfig,
     ConfigError,
@@ -19,6 +19,7 @@ from tp_common.config import (
     load_config,
     parse_config,
 )
+from tp_common.model.room import ScriptedPath
 
 DT_S = 1.0 / 500.0
 

@@ -22,8 +22,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from channel.delays import DELAY_MODELS, TRACE_MODES, DelayModel, make_delay
-from channel.impairments import LOSS_MODELS, LossModel, make_loss
+from tp_common.model.delays import DELAY_MODELS, TRACE_MODES, DelayModel, make_delay
+from tp_common.model.loss import LOSS_MODELS, LossModel, make_loss
 from tp_common.wire import MAX_PAYLOAD_BYTES
 
 

@@ -178,7 +178,7 @@ class CameraFrame:
 class Collision:
     """A collision of the robot with an obstacle (``topic = collisions``).
 
-    Sent once when a contact episode begins (see :mod:`remote_site.world`).
+    Sent once when a contact episode begins (see :mod:`tp_common.model.room`).
 
     Attributes
     ----------

@@ -11,11 +11,27 @@ from __future__ import annotations
 import csv
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from operator_site.offline import Trajectory
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Truth at every tick and the command applied in each.
+
+    Attributes
+    ----------
+    truth : (k+1, 3) poses (m, m, rad) at ticks 0..k.
+    commands : (k, 2) commands (m/s, rad/s) applied from tick i to i+1.
+    dt_s : tick (s).
+    """
+
+    truth: np.ndarray
+    commands: np.ndarray
+    dt_s: float
+
 
 COLUMNS = ("t", "x", "y", "yaw", "linear", "angular")
 #: Ticks may vary by this fraction around their median before a file is refused.

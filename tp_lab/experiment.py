@@ -41,17 +41,9 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from estimator.factory import make_estimators
+from operator_site.estimators import make_estimators
 from operator_site.metrics import pose_errors
-from operator_site.offline import (
-    Trajectory,
-    applied_commands,
-    late_measurements,
-    run_estimators,
-    simulate_trajectory,
-)
 from operator_site.paths import raster_path
-from operator_site.trajectory import TrajectoryError, read_trajectory, write_trajectory
 from tp_common.cli import EXIT_USAGE
 from tp_common.config import (
     ESTIMATOR_NAMES,
@@ -59,6 +51,13 @@ from tp_common.config import (
     RunConfig,
     as_table,
     parse_config,
+)
+from tp_common.trajectory import Trajectory, TrajectoryError, read_trajectory, write_trajectory
+from tp_lab.offline import (
+    applied_commands,
+    late_measurements,
+    run_estimators,
+    simulate_trajectory,
 )
 
 #: Names used in the printed Table 1.

@@ -2,7 +2,7 @@
 delay model, and the estimators run over them tick by tick.
 
 Deterministic for a seed and much faster than real time. It uses the same delay
-models (:mod:`channel.delays`), the same motion model and estimators
+models (:mod:`tp_common.model.delays`), the same motion model and estimators
 (:mod:`estimator`) and the same error metrics (:mod:`operator_site.metrics`) as a
 live run: nothing here is a second copy of them.
 """
@@ -13,26 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from channel.delays import DelayModel
-from channel.impairments import LossModel
 from estimator import motion
 from estimator.base import Estimator
-
-
-@dataclass(frozen=True)
-class Trajectory:
-    """Truth at every tick and the command applied in each.
-
-    Attributes
-    ----------
-    truth : (k+1, 3) poses (m, m, rad) at ticks 0..k.
-    commands : (k, 2) commands (m/s, rad/s) applied from tick i to i+1.
-    dt_s : tick (s).
-    """
-
-    truth: np.ndarray
-    commands: np.ndarray
-    dt_s: float
+from tp_common.model.delays import DelayModel
+from tp_common.model.loss import LossModel
+from tp_common.trajectory import Trajectory
 
 
 @dataclass(frozen=True)

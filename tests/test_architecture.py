@@ -1,0 +1,80 @@
+"""The house rules (docs/architecture.md), checked on the source: which package
+may import which. A new import that crosses a wall fails here, naming the file."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.unit
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The three processes: none imports another.
+ROOMS = ("remote_site", "channel", "operator_site")
+#: The shared floor: plumbing and the models both sites know.
+FLOOR = "tp_common"
+#: The pure numerical core.
+CORE = "estimator"
+#: The top floor: it may use everything, nothing imports it.
+LAB = "tp_lab"
+PROJECT = (*ROOMS, FLOOR, CORE, LAB, "tp_config")
+#: Libraries the pure core must not touch: I/O, networking, display, simulation.
+IO_LIBRARIES = (
+    "zenoh", "rerun", "pybullet", "pybullet_data", "msgpack", "socket", "subprocess",
+    "threading", "multiprocessing", "logging", "time", "os", "tomllib", "json", "csv",
+)  # fmt: skip
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    """Every module ``path`` imports (absolute names), with its line."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.append((node.lineno, node.module))
+    return out
+
+
+def _violations(package: str, allowed: tuple[str, ...], forbidden_libs: tuple[str, ...] = ()):
+    """``file:line imports X`` for each import of ``package`` outside ``allowed``."""
+    bad = []
+    for path in sorted((ROOT / package).rglob("*.py")):
+        for line, module in _imports(path):
+            top = module.split(".")[0]
+            if (top in PROJECT and top != package and top not in allowed) or top in forbidden_libs:
+                bad.append(f"{path.relative_to(ROOT)}:{line} imports {module}")
+    return bad
+
+
+@pytest.mark.parametrize("room", ROOMS)
+def test_a_process_room_imports_no_other_room_and_not_the_lab(room: str) -> None:
+    assert _violations(room, allowed=(FLOOR, CORE, "tp_config")) == []
+
+
+def test_the_shared_floor_imports_no_room() -> None:
+    assert _violations(FLOOR, allowed=(CORE, "tp_config")) == []
+
+
+def test_the_estimator_is_pure() -> None:
+    assert _violations(CORE, allowed=(), forbidden_libs=IO_LIBRARIES) == []
+
+
+def test_nothing_imports_the_lab() -> None:
+    others = [p for p in PROJECT if p != LAB]
+    bad = [v for p in others for v in _violations(p, allowed=tuple(o for o in PROJECT if o != LAB))]
+    assert bad == []
+
+
+def test_the_rules_see_every_package() -> None:
+    """A package the rules do not know would escape them."""
+    packages = {p.parent.name for p in ROOT.glob("*/__init__.py")}
+    assert packages - {"config", "tests", "benchmarks"} <= set(PROJECT), packages
+
+
+def test_the_checker_catches_a_crossing(tmp_path: Path) -> None:
+    bad = tmp_path / "x.py"
+    bad.write_text("from remote_site.safety import CommandGate\nimport zenoh\n")
+    assert _imports(bad) == [(1, "remote_site.safety"), (2, "zenoh")]
