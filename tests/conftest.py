@@ -1,4 +1,17 @@
-"""Shared fixtures: free loopback ports, run configs, and the real console scripts."""
+"""Shared fixtures: free loopback ports, run configs, and the real console scripts.
+
+The tests come in three layers, one folder and one marker each (registered in
+``pyproject.toml``), so that ``pytest -m unit`` is the inner loop:
+
+* ``unit/``: no sockets, no subprocesses (numerics, codecs, the gate, the loops
+  driven with synthetic inputs);
+* ``loopback/``: real Zenoh sessions (or servers) inside the test process, on
+  loopback;
+* ``process/``: the real console scripts as subprocesses, ended with SIGINT.
+
+A test module of one layer may import helpers from a module of a lower one (the
+layer folders are on ``sys.path``; module names are unique across them).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +24,24 @@ from pathlib import Path
 
 import pytest
 import zenoh
+
+from tp_common import certs
+from tp_common.config import RunConfig, load_config
+
+#: The layers, lowest first: folder name = marker name.
+LAYERS = ("unit", "loopback", "process")
+_HERE = Path(__file__).resolve().parent
+for _layer in reversed(LAYERS):
+    if str(_HERE / _layer) not in sys.path:
+        sys.path.insert(0, str(_HERE / _layer))
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test with the layer of its folder."""
+    for item in items:
+        layer = item.path.parent.name
+        if layer in LAYERS:
+            item.add_marker(getattr(pytest.mark, layer))
 
 
 def free_port() -> int:
@@ -62,3 +93,17 @@ def procs() -> Iterator[list[subprocess.Popen[str]]]:
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+@pytest.fixture(scope="module")
+def cfg() -> RunConfig:
+    """The default run configuration."""
+    return load_config()
+
+
+@pytest.fixture
+def ca_dir(tmp_path: Path) -> Path:
+    """An OUTDIR with a CA and the run's four identities, made in-process by tp-certs."""
+    outdir = tmp_path / "certs"
+    assert certs.main([str(outdir)]) == 0
+    return outdir

@@ -7,36 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
-
-from tp_common.trajectory import Trajectory, TrajectoryError, read_trajectory, write_trajectory
-from tp_lab import experiment as ex
-
-SMALL = """
-[experiment]
-name = "small"
-seeds = 2
-estimators = ["measured", "ekf", "asekf", "replay"]
-
-[base.operator.raster]
-legs = 1
-leg_m = 0.6
-
-[[scenario]]
-name = "certain"
-paper = { ekf = 114.82, asekf = 30.84, improvement = 73.15 }
-[scenario.config.channel.downlink.delay]
-model = "constant"
-mean_steps = 50
-
-[[scenario]]
-name = "gamma"
-[scenario.config.channel.downlink.delay]
-model = "gamma"
-mean_steps = 50
-std_steps = 10
-"""
+from test_experiment import SMALL
 
 
 def _run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
@@ -44,35 +16,6 @@ def _run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str
         [sys.executable, "-m", "tp_lab.experiment", *args],
         capture_output=True, text=True, timeout=300, cwd=cwd,
     )  # fmt: skip
-
-
-def test_trajectory_csv_round_trip(tmp_path: Path) -> None:
-    t = np.linspace(0, 1, 11)
-    traj = Trajectory(np.column_stack([t, 2 * t, 0.1 * t]), np.full((10, 2), [0.3, 0.1]), 0.1)
-    write_trajectory(tmp_path / "t.csv", traj)
-    back = read_trajectory(tmp_path / "t.csv")
-    np.testing.assert_allclose(back.truth, traj.truth, atol=1e-6)
-    np.testing.assert_allclose(back.commands, traj.commands, atol=1e-6)
-    assert back.dt_s == pytest.approx(0.1)
-
-
-@pytest.mark.parametrize(
-    ("body", "message"),
-    [
-        ("t,x,y,yaw,linear\n0,0,0,0,0\n", "missing column(s): angular"),
-        ("t,x,y,yaw,linear,angular\n0,0,0,0,0,0\n0.1,nan,0,0,0,0\n", "row 3, column x"),
-        ("t,x,y,yaw,linear,angular\n0,0,0,0,0,0\n0.1,0,0,0,fast,0\n", "row 3, column linear"),
-        ("t,x,y,yaw,linear,angular\n0,0,0,0,0,0\n0.1,0,0,0,0,0\n0.1,0,0,0,0,0\n",
-         "row 4, column t: time does not increase"),
-        ("t,x,y,yaw,linear,angular\n0,0,0,0,0,0\n", "at least two rows"),
-    ],
-)  # fmt: skip
-def test_bad_trajectory_files_name_row_and_column(tmp_path: Path, body: str, message: str) -> None:
-    f = tmp_path / "bad.csv"
-    f.write_text(body)
-    with pytest.raises(TrajectoryError) as info:
-        read_trajectory(f)
-    assert message in str(info.value)
 
 
 def test_offline_results_are_deterministic_and_complete(tmp_path: Path) -> None:
@@ -117,21 +60,6 @@ def test_an_earlier_run_is_never_overwritten_unless_asked(tmp_path: Path) -> Non
     assert (out / "results.json").read_text() == "earlier"
     assert _run(str(f), "--out", str(out), "--force").returncode == 0
     assert json.loads((out / "results.json").read_text())["experiment"] == "small"
-
-
-def test_an_interrupted_run_leaves_nothing_half_written(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    exp = ex.parse_experiment(__import__("tomllib").loads(SMALL.replace("seeds = 2", "seeds = 1")))
-
-    def boom(*_a: object, **_k: object) -> None:
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(ex, "write_figures", boom)
-    with pytest.raises(KeyboardInterrupt):
-        ex.run_experiment(exp, tmp_path / "out")
-    assert not (tmp_path / "out").exists()
-    assert list(tmp_path.iterdir()) == []  # no temporary directory left behind
 
 
 def test_sweep_writes_its_plot(tmp_path: Path) -> None:

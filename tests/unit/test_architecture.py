@@ -8,9 +8,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.unit
-
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 #: The three processes: none imports another.
 ROOMS = ("remote_site", "channel", "operator_site")
 #: The shared floor: plumbing and the models both sites know.

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import pty
 import shutil
 import signal
 import subprocess
@@ -15,143 +14,13 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 from conftest import start, write_config, zenoh_client
+from test_operator_loopback import _entities
 
 from estimator import motion
-from operator_site.roundtrip import MEDIAN_EVERY, MIN_ECHOES, CommandTimeline
-from operator_site.sources import KeyboardSource, WaypointSource, read_waypoints
-from tp_common.config import ConfigError, load_config
-from tp_common.model.delays import ConstantDelay
-from tp_common.model.drive import DriveLimiter
 from tp_common.wire import Pose, decode_cmd_vel, decode_pose
-
-DT = 0.002
-
-
-# -- round-trip compensation ---------------------------------------------------------
-
-
-def _robot_applies(sent: np.ndarray, delay_ticks: int, robot: object) -> np.ndarray:
-    """What the robot's driver does with commands arriving ``delay_ticks`` late."""
-    limiter = DriveLimiter(robot)  # type: ignore[arg-type]
-    out = np.zeros_like(sent)
-    for t in range(len(sent)):
-        target = sent[t - delay_ticks] if t >= delay_ticks else (0.0, 0.0)
-        out[t] = limiter.step(*target, DT)
-    return out
-
-
-def test_timeline_predicts_what_the_robot_applies_and_where_a_command_lands() -> None:
-    cfg = load_config(None)
-    d = 50
-    # A step in speed faster than the robot may accelerate, then a turn.
-    sent = np.zeros((1500, 2))
-    sent[100:700, 0] = 0.4
-    sent[700:1200, 1] = 0.5
-    applied = _robot_applies(sent, d, cfg.robot)
-    truth = np.zeros((len(sent) + 1, 3))
-    for t, u in enumerate(applied):
-        truth[t + 1] = motion.step(truth[t], u, DT)
-    tl = CommandTimeline(cfg.robot, DT, ConstantDelay(d * DT))
-    worst = 0.0
-    for t, u in enumerate(sent):
-        tl.sent(t, t, 0, (float(u[0]), float(u[1])))
-        np.testing.assert_allclose(tl.applied(t), applied[t], atol=1e-12)
-        if t + d < len(sent):
-            # The command sent in t first acts in tick t + d, from truth[t + d].
-            landing = tl.landing(truth[t + 1])
-            worst = max(worst, float(np.hypot(*(landing[:2] - truth[t + d, :2]))))
-    assert worst < 1e-9
-
-
-def test_timeline_learns_the_uplink_delay_from_cmd_seq_echoes() -> None:
-    cfg = load_config(None)
-    tl = CommandTimeline(cfg.robot, DT, ConstantDelay(0.0))
-    assert tl.delay_ticks == 0
-    t_ns = 1_000_000_000
-    for seq in range(MIN_ECHOES + MEDIAN_EVERY):
-        tl.sent(seq, seq, t_ns + seq * 2_000_000, (0.1, 0.0))
-    for seq in range(MIN_ECHOES + MEDIAN_EVERY):
-        # Applied 80 ms after it was sent; a second pose with the same cmd_seq is no echo.
-        assert tl.echo(seq, t_ns + seq * 2_000_000 + 80_000_000) == pytest.approx(0.08)
-        assert tl.echo(seq, t_ns + seq * 2_000_000 + 82_000_000) is None
-    assert tl.echo(10_000, t_ns) is None  # never sent: no echo
-    assert tl.delay_ticks == 40
-
-
-# -- command sources -----------------------------------------------------------------
-
-
-def test_waypoint_source_reaches_every_waypoint_closed_loop() -> None:
-    cfg = load_config(None)
-    pts = np.array([[1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-    src = WaypointSource(pts, 0.3, 0.5, 0.05, 2.0, 1.0)
-    limiter = DriveLimiter(cfg.robot)
-    x = np.zeros(3)
-    closest = [math.inf] * len(pts)
-    for _ in range(round(60 / DT)):
-        if src.done:
-            break
-        u = limiter.step(*src.next(x), DT)
-        x = motion.step(x, np.array(u), DT)
-        for i, p in enumerate(pts):
-            closest[i] = min(closest[i], float(np.hypot(*(x[:2] - p))))
-    assert src.done
-    assert max(closest) <= 0.05
-    assert src.next(x) == (0.0, 0.0)
-
-
-def test_waypoint_file_errors_name_row_and_column(tmp_path: Path) -> None:
-    good = tmp_path / "good.csv"
-    good.write_text("x,y\n1.0,0.0\n1.0,1.0\n")
-    np.testing.assert_allclose(read_waypoints(good), [[1.0, 0.0], [1.0, 1.0]])
-    bad = tmp_path / "bad.csv"
-    bad.write_text("x,y\n1.0,0.0\n1.0,abc\n")
-    with pytest.raises(ConfigError, match="row 3, column y"):
-        read_waypoints(bad)
-    nocol = tmp_path / "nocol.csv"
-    nocol.write_text("x,z\n1,2\n")
-    with pytest.raises(ConfigError, match="no column 'y'"):
-        read_waypoints(nocol)
-    with pytest.raises(ConfigError, match=r"operator\.waypoints\.file"):
-        read_waypoints(tmp_path / "missing.csv")
-
-
-def test_keyboard_source_keys_of_teleop_twist_keyboard() -> None:
-    master, slave = pty.openpty()
-    term = os.fdopen(slave, "r")
-    try:
-        kb = KeyboardSource(0.2, 0.4, 0.5, 0.5, terminal=term)  # type: ignore[arg-type]
-
-        def after(keys: bytes) -> tuple[float, float]:
-            n = kb.keys + len(keys)
-            os.write(master, keys)
-            deadline = time.monotonic() + 5
-            while kb.keys < n and time.monotonic() < deadline:
-                time.sleep(0.01)
-            return kb.next(np.zeros(3))
-
-        assert kb.next(np.zeros(3)) == (0.0, 0.0)
-        assert after(b"i") == pytest.approx((0.2, 0.0))
-        assert after(b"j") == pytest.approx((0.0, 0.4))
-        assert after(b"o") == pytest.approx((0.2, -0.4))
-        assert after(b"k") == (0.0, 0.0)
-        assert after(b"qi") == pytest.approx((0.22, 0.0))
-        assert after(b",") == pytest.approx((-0.22, 0.0))
-        assert after(b" ") == (0.0, 0.0)  # any other key stops
-        for _ in range(20):
-            after(b"q")
-        assert after(b"u") == pytest.approx((0.5, 0.5))  # never beyond the robot's limits
-        kb.close()
-    finally:
-        term.close()
-        os.close(master)
-
-
-# -- live runs -----------------------------------------------------------------------
 
 #: Every entity of the blueprint a raster run logs.
 DISPLAY_ENTITIES = [
@@ -196,14 +65,6 @@ leg_m = {leg_m}
 step_m = 0.4
 """,
     )
-
-
-def _entities(rrd: Path) -> set[str]:
-    from rerun.chunk import RrdReader
-
-    reader = RrdReader(rrd)
-    assert reader.blueprints(), "no default blueprint"
-    return {chunk.entity_path for chunk in reader.stream()}
 
 
 def _metrics(tmp_path: Path) -> dict:
@@ -462,25 +323,3 @@ angular_radps = 0.5
     m = _metrics(tmp_path)
     assert m["source"] == "keyboard"
     assert m["metrics"]["asekf"]["rmse_mm"] < m["metrics"]["ekf"]["rmse_mm"]
-
-
-def test_display_serves_the_web_viewer(tmp_path: Path) -> None:
-    """``--viewer web``: the web viewer answers, and the recording is still saved."""
-    import urllib.request
-
-    from conftest import free_port
-
-    from operator_site.display import Display
-
-    cfg = load_config(None)
-    web = free_port()
-    display = Display(tmp_path / "op.rrd", cfg.robot, cfg.remote.room, "web",
-                      web_port=web, grpc_port=free_port())  # fmt: skip
-    try:
-        assert display.viewer_url.startswith(f"http://127.0.0.1:{web}/")
-        with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10) as r:
-            assert r.status == 200 and b"<html" in r.read().lower()
-        display.frame(0.0, {"asekf": np.zeros(3)})
-    finally:
-        display.close(0.0)
-    assert "/world/robots/asekf" in _entities(tmp_path / "op.rrd")

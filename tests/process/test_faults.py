@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 from conftest import start, write_config, zenoh_client
-from test_operator import LineWatcher, _query_channel
+from test_operator_process import LineWatcher, _query_channel
 
 from tp_common.wire import Pose, decode_pose
 

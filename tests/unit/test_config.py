@@ -3,22 +3,11 @@
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from tp_common.config import ConfigError, load_config, parse_config
-
-
-def test_default_config_loads_from_any_directory(tmp_path: Path) -> None:
-    out = subprocess.run(
-        [sys.executable, "-c", "from tp_common.config import load_config; "
-         "print(load_config().remote.rate_hz)"],
-        cwd=tmp_path, capture_output=True, text=True, check=True,
-    )  # fmt: skip
-    assert out.stdout.strip() == "500.0"
 
 
 def test_user_file_names_only_what_differs(tmp_path: Path) -> None:
@@ -78,20 +67,6 @@ def test_bad_values_name_the_key_and_value(user: dict, key: str, value: object) 
     assert info.value.key == key
     assert info.value.value == value
     assert "\n" not in str(info.value)
-
-
-@pytest.mark.parametrize("script", ["remote_site", "channel", "operator_site", "tp_common.launch"])
-def test_bad_config_exits_2_with_one_line(tmp_path: Path, script: str) -> None:
-    f = tmp_path / "bad.toml"
-    f.write_text("[channel.downlink.delay]\nstd_s = -1.0\n")
-    out = subprocess.run(
-        [sys.executable, "-m", script, "--config", str(f)], capture_output=True, text=True,
-        timeout=60,
-    )  # fmt: skip
-    assert out.returncode == 2
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1, out.stderr
-    assert "channel.downlink.delay.std_s" in lines[0] and "-1.0" in lines[0]
 
 
 def test_a_model_that_is_not_a_name_or_numbers_that_overflow_are_config_errors() -> None:

@@ -8,9 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
@@ -112,20 +109,3 @@ def test_umbmark_recovers_errors_of_the_other_sign(cfg: RunConfig) -> None:
     result = run_umbmark(dataclasses.replace(cfg, remote=remote), runs=1, side_m=SIDE_M)
     assert relative_error(result.estimate.e_d, 0.997) <= 0.1
     assert relative_error(result.estimate.e_b, 0.99) <= 0.1
-
-
-def test_cli_prints_the_estimate_and_refuses_bad_config(tmp_path: Path) -> None:
-    out = subprocess.run(
-        [sys.executable, "-m", "remote_site.umbmark", "--runs", "1", "--side-m", "1"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert out.returncode == 0, out.stderr
-    assert "estimated" in out.stdout and "corrected geometry" in out.stdout
-    bad = tmp_path / "bad.toml"
-    bad.write_text("[remote]\nwheelbase_scale = -1.0\n")
-    out = subprocess.run(
-        [sys.executable, "-m", "remote_site.umbmark", "--config", str(bad)],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
-    assert out.returncode == 2
-    assert "remote.wheelbase_scale" in out.stderr and len(out.stderr.strip().splitlines()) == 1
