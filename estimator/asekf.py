@@ -183,7 +183,7 @@ class AsEkf(EstimatorBase):
         L = np.linalg.cholesky(np.linalg.inv(0.5 * (S + S.T)))
         W = L.T @ C  # (r, n)
         self._X += (W.T @ (L.T @ y)).reshape(self._m, 3)
-        self._X[:, 2] = np.remainder(self._X[:, 2] + np.pi, 2.0 * np.pi) - np.pi
+        self._X[:, 2] = motion.wrap_angles(self._X[:, 2])
         # In place: P is symmetric and C-ordered, so its transpose is the
         # Fortran-ordered view BLAS updates without a copy.
         out = dgemm(-1.0, W, W, beta=1.0, c=self._P.T, trans_a=1, overwrite_c=1)
@@ -263,7 +263,7 @@ class AsEkfPmf(AsEkf):
             blocks = (self._head - self._lags) % m
             Xs = self._X[blocks]  # (L, 3)
             ref = Xs[int(np.argmax(self._p)), 2]
-            dyaw = np.remainder(Xs[:, 2] - ref + np.pi, 2 * np.pi) - np.pi
+            dyaw = motion.wrap_angles(Xs[:, 2] - ref)
             zhat = np.array([self._p @ Xs[:, 0], self._p @ Xs[:, 1], ref + self._p @ dyaw])
             D = np.column_stack([Xs[:, 0] - zhat[0], Xs[:, 1] - zhat[1], dyaw - (zhat[2] - ref)])
             P3 = self._P.reshape(m, 3, -1)  # block rows of P, a view

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -49,8 +49,6 @@ class EstimatorStats:
     duplicates: int = 0
     #: Normalised innovation squared of the last measurement considered.
     last_nis: float = math.nan
-    #: Innovation (3,) of the last measurement considered.
-    last_innovation: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
     def as_dict(self) -> dict[str, float | int]:
         """The counters and the last NIS, for JSON and the display."""
@@ -188,7 +186,6 @@ class EstimatorBase:
         """Record the innovation ``y`` (3,) with covariance ``S`` (3, 3); whether it
         passes the Mahalanobis gate (always, when gating is off)."""
         nis = nis3(y, S)
-        self.stats.last_innovation = y
         self.stats.last_nis = nis
         if self.gate_chi2 <= 0.0 or nis <= self.gate_chi2:
             self._refused_in_row = 0

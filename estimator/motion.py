@@ -16,9 +16,14 @@ DIM_X = 3
 
 
 def wrap_angle(a: float) -> float:
-    """Wrap an angle (rad) to (-pi, pi]."""
+    """Wrap an angle (rad) to (-pi, pi], the one convention of the project."""
     w = math.remainder(a, 2.0 * math.pi)
     return math.pi if w == -math.pi else w
+
+
+def wrap_angles(a: np.ndarray) -> np.ndarray:
+    """:func:`wrap_angle` of every element of ``a`` (rad), to (-pi, pi]."""
+    return np.pi - np.remainder(np.pi - a, 2.0 * np.pi)
 
 
 def residual(z: np.ndarray, zhat: np.ndarray) -> np.ndarray:

@@ -80,7 +80,6 @@ class OnlinePmf:
         self.forgetting = forgetting
         self._w = np.full(self.N + 1, prior_weight / (self.N + 1))
         self._scale = 1.0  # weights are stored divided by the decay so far
-        self.observed = 0
 
     def observe(self, lag_steps: int) -> None:
         """Record the lag (ticks) of one arrival."""
@@ -91,7 +90,6 @@ class OnlinePmf:
             self._w /= self._scale
             self._scale = 1.0
         self._w[lag_steps] += self._scale
-        self.observed += 1
 
     @property
     def pmf(self) -> np.ndarray:

@@ -51,5 +51,5 @@ class DenseAsEkf:
         S = H @ self.P @ H.T + self.R
         K = self.P @ H.T @ np.linalg.inv(S)
         self.X = self.X + K @ y
-        self.X[2::3] = np.remainder(self.X[2::3] + np.pi, 2 * np.pi) - np.pi
+        self.X[2::3] = motion.wrap_angles(self.X[2::3])
         self.P = self.P - K @ S @ K.T

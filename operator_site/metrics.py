@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from estimator import motion
+
 
 def interpolate_truth(t_ns: np.ndarray, truth_t_ns: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Truth (k, 3) at times ``t_ns``, linear in x, y and in unwrapped yaw.
@@ -33,7 +35,7 @@ def pose_errors(est: np.ndarray, truth: np.ndarray) -> dict[str, float]:
         return {"rmse_mm": nan, "mean_mm": nan, "max_mm": nan, "heading_rmse_deg": nan,
                 "heading_mean_deg": nan, "heading_max_deg": nan, "n": 0}  # fmt: skip
     d = np.hypot(est[ok, 0] - truth[ok, 0], est[ok, 1] - truth[ok, 1]) * 1e3
-    dyaw = np.abs(np.remainder(est[ok, 2] - truth[ok, 2] + math.pi, 2 * math.pi) - math.pi)
+    dyaw = np.abs(motion.wrap_angles(est[ok, 2] - truth[ok, 2]))
     return {
         "rmse_mm": float(np.sqrt(np.mean(d**2))),
         "mean_mm": float(np.mean(d)),

@@ -45,20 +45,6 @@ MEDIAN_EVERY = 50
 HISTORY_TICKS = 1 << 14
 
 
-def model_median_s(delay: DelayModel) -> float:
-    """The median of a delay model (s), found from its cdf."""
-    lo, hi = 0.0, max(1e-3, 4.0 * (delay.mean_s + delay.std_s))
-    while float(delay.cdf(np.array([hi]))[0]) < 0.5 and hi < 1e4:
-        hi *= 2.0
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if float(delay.cdf(np.array([mid]))[0]) < 0.5:
-            lo = mid
-        else:
-            hi = mid
-    return hi
-
-
 class CommandTimeline:
     """The commands sent, the uplink delay they meet, and what the robot applies.
 
@@ -76,7 +62,7 @@ class CommandTimeline:
     def __init__(self, robot: RobotConfig, dt_s: float, uplink: DelayModel) -> None:
         self._dt = dt_s
         self._limiter = DriveLimiter(robot)
-        self._model_ticks = round(model_median_s(uplink) / dt_s)
+        self._model_ticks = round(uplink.median_s / dt_s)
         self._cmds = np.zeros((HISTORY_TICKS, 2))
         self._send_ns: dict[int, int] = {}
         self._seen: dict[int, int] = {}
@@ -156,4 +142,4 @@ class CommandTimeline:
         return motion.roll_forward(x_now, np.array(us), self._dt)
 
 
-__all__ = ["CommandTimeline", "model_median_s"]
+__all__ = ["CommandTimeline"]

@@ -328,8 +328,8 @@ class UmbmarkResult:
         Side of the square (m).
     cw_m, ccw_m : tuple of (x, y)
         Return errors of each clockwise and counter-clockwise run (m).
-    errors, errors_first_order : Errors
-        Alpha and beta solved from the model, and from the closed forms.
+    errors : Errors
+        Alpha and beta solved from the model.
     estimate, estimate_first_order : Geometry
         E_d, E_b and corrected geometry from each.
     """
@@ -338,7 +338,6 @@ class UmbmarkResult:
     cw_m: tuple[tuple[float, float], ...]
     ccw_m: tuple[tuple[float, float], ...]
     errors: Errors
-    errors_first_order: Errors
     estimate: Geometry
     estimate_first_order: Geometry
 
@@ -379,7 +378,6 @@ def analyse(
         cw_m=tuple(cw_m),
         ccw_m=tuple(ccw_m),
         errors=errors,
-        errors_first_order=first,
         estimate=geometry(errors, side_m, robot),
         estimate_first_order=geometry(first, side_m, robot),
     )

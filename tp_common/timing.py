@@ -33,7 +33,6 @@ class RateLoop:
         self._resync = self.RESYNC_PERIODS if resync_periods is None else resync_periods
         self.iterations = 0
         self.deadline_misses = 0
-        self.resyncs = 0
         self.skipped = 0
         self.max_period_s = 0.0
         self._errors = np.zeros(keep)
@@ -72,7 +71,6 @@ class RateLoop:
         self._next += self.period_s
         if now - self._next > self._resync * self.period_s:
             self._next = now + self.period_s
-            self.resyncs += 1
 
     def percentiles_ms(self, q: tuple[float, ...] = (50.0, 99.0)) -> tuple[float, ...]:
         """Percentiles of the absolute period error (ms) over the kept periods."""

@@ -102,16 +102,6 @@ class Experiment:
     sweep_key: str | None
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
 def _set_dotted(table: dict[str, Any], key: str, value: Any) -> dict[str, Any]:
     out = copy.deepcopy(table)
     node = out
@@ -174,7 +164,10 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
     window = e.get("moving_mean_steps", 200)
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ConfigError("experiment.moving_mean_steps", window, "must be an integer >= 1")
-    base = raw.get("base", {})
+    try:
+        base_table = as_table(parse_config(raw.get("base", {})))
+    except ConfigError as exc:
+        raise ConfigError(f"base.{exc.key}", exc.value, exc.reason) from None
     scen_raw = raw.get("scenario", [{"name": "default"}])
     if not isinstance(scen_raw, list) or not scen_raw:
         raise ConfigError("scenario", scen_raw, "must be a non-empty array of tables")
@@ -198,11 +191,14 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
             if full in names:
                 raise ConfigError("scenario.name", sname, "appears twice")
             names.add(full)
-            over = _merge(base, s.get("config", {}))
+            over = s.get("config", {})
             if value is not None and sweep_key is not None:
                 over = _set_dotted(over, sweep_key, value)
             try:
-                cfg = parse_config(over)
+                # The config loader's own merge, twice: the base over the defaults,
+                # the scenario over the base (a delay table naming its model
+                # replaces the one below it whole, in both).
+                cfg = parse_config(over, default=base_table)
             except ConfigError as exc:
                 raise ConfigError(f"scenario.{sname}.{exc.key}", exc.value, exc.reason) from None
             paper = {k: float(v) for k, v in s.get("paper", {}).items()}
@@ -268,7 +264,7 @@ def run_offline(
         truth = simulate_trajectory(applied, dt, rng, exp.slip_std)
         # Round-trip compensation by the uplink model: the estimators predict with
         # each command as the robot will apply it, its median uplink delay later.
-        lag = round(_median(uplink.delay.build().cdf) * cfg.remote.rate_hz)
+        lag = round(uplink.delay.build().median_s * cfg.remote.rate_hz)
         predicted = np.vstack([np.zeros((lag, 2)), sent])[: len(sent)]
         traj = Trajectory(truth.truth, predicted, dt)
     else:
@@ -287,13 +283,6 @@ def run_offline(
         metrics[n] = pose_errors(tr, traj.truth)
         errors[n] = np.hypot(tr[:, 0] - traj.truth[:, 0], tr[:, 1] - traj.truth[:, 1]) * 1e3
     return RunOutcome(metrics, errors, tracks, traj)
-
-
-def _median(cdf: Any) -> float:
-    t = np.linspace(0.0, 10.0, 100001)
-    F = np.asarray(cdf(t))
-    idx = np.flatnonzero(F >= 0.5)
-    return float(t[idx[0]]) if idx.size else 0.0
 
 
 def run_live(
@@ -486,14 +475,11 @@ def write_figures(
     import matplotlib.pyplot as plt
 
     files = []
-    colors = {
-        "measured": "#e6463c",
-        "ekf": "#f0aa1e",
-        "asekf": "#3c82f0",
-        "asekf_pmf": "#965ae6",
-        "replay": "#444444",
-        "dead_reckoning": "#888888",
-    }
+    from operator_site.display import COLORS  # rerun is imported only when drawing
+
+    # The display's colours, but replay's light grey would vanish on white paper.
+    colors = {n: "#{:02x}{:02x}{:02x}".format(*c) for n, c in COLORS.items()}
+    colors["replay"] = "#444444"
     for name, oc in outcomes.items():
         fig, ax = plt.subplots(figsize=(8, 4), dpi=110)
         for n in ("ekf", "asekf"):

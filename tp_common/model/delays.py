@@ -40,6 +40,21 @@ class DelayModel(ABC):
     def std_s(self) -> float:
         """Exact standard deviation (s)."""
 
+    @property
+    def median_s(self) -> float:
+        """The median (s): the smallest delay whose cdf reaches 0.5, by bisection
+        on :meth:`cdf` to 1e-12 of the bracket (exact for a step cdf too)."""
+        lo, hi = 0.0, max(1e-3, 4.0 * (self.mean_s + self.std_s))
+        while float(self.cdf(np.array([hi]))[0]) < 0.5 and hi < 1e4:
+            hi *= 2.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if float(self.cdf(np.array([mid]))[0]) < 0.5:
+                lo = mid
+            else:
+                hi = mid
+        return hi
+
 
 @dataclass(frozen=True)
 class ConstantDelay(DelayModel):
