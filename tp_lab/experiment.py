@@ -114,6 +114,53 @@ def _set_dotted(table: dict[str, Any], key: str, value: Any) -> dict[str, Any]:
     return out
 
 
+def _parse_scenarios(raw: dict[str, Any]) -> tuple[list[Scenario], str | None]:
+    """The scenarios of an experiment file (each swept value its own) and the sweep key."""
+    try:
+        base_table = as_table(parse_config(raw.get("base", {})))
+    except ConfigError as exc:
+        raise ConfigError(f"base.{exc.key}", exc.value, exc.reason) from None
+    scen_raw = raw.get("scenario", [{"name": "default"}])
+    if not isinstance(scen_raw, list) or not scen_raw:
+        raise ConfigError("scenario", scen_raw, "must be a non-empty array of tables")
+    sweep = raw.get("sweep")
+    values: list[float | None] = [None]
+    sweep_key = None
+    if sweep is not None:
+        sweep_key = sweep.get("key")
+        values = sweep.get("values")
+        if not isinstance(sweep_key, str) or not isinstance(values, list) or not values:
+            raise ConfigError("sweep", sweep, "needs key (a dotted config key) and values")
+    scenarios = []
+    names: set[str] = set()
+    for i, s in enumerate(scen_raw):
+        sname = s.get("name", f"scenario{i}")
+        for k, v in s.items():
+            if k not in {"name", "label", "config", "paper"}:
+                raise ConfigError(f"scenario.{sname}.{k}", v, "unknown key")
+        for value in values:
+            full = f"{sname}@{value:g}" if value is not None else sname
+            if full in names:
+                raise ConfigError("scenario.name", sname, "appears twice")
+            names.add(full)
+            over = s.get("config", {})
+            if value is not None and sweep_key is not None:
+                over = _set_dotted(over, sweep_key, value)
+            try:
+                # The config loader's own merge, twice: the base over the defaults,
+                # the scenario over the base (a delay table naming its model
+                # replaces the one below it whole, in both).
+                cfg = parse_config(over, default=base_table)
+            except ConfigError as exc:
+                raise ConfigError(f"scenario.{sname}.{exc.key}", exc.value, exc.reason) from None
+            paper = {k: float(v) for k, v in s.get("paper", {}).items()}
+            label = str(s.get("label", sname))
+            if value is not None:
+                label = f"{label} @ {value:g}"
+            scenarios.append(Scenario(full, label, cfg, paper, value))
+    return scenarios, sweep_key
+
+
 def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experiment:
     """Build an :class:`Experiment` from the TOML table of an experiment file.
 
@@ -164,48 +211,7 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
     window = e.get("moving_mean_steps", 200)
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ConfigError("experiment.moving_mean_steps", window, "must be an integer >= 1")
-    try:
-        base_table = as_table(parse_config(raw.get("base", {})))
-    except ConfigError as exc:
-        raise ConfigError(f"base.{exc.key}", exc.value, exc.reason) from None
-    scen_raw = raw.get("scenario", [{"name": "default"}])
-    if not isinstance(scen_raw, list) or not scen_raw:
-        raise ConfigError("scenario", scen_raw, "must be a non-empty array of tables")
-    sweep = raw.get("sweep")
-    values: list[float | None] = [None]
-    sweep_key = None
-    if sweep is not None:
-        sweep_key = sweep.get("key")
-        values = sweep.get("values")
-        if not isinstance(sweep_key, str) or not isinstance(values, list) or not values:
-            raise ConfigError("sweep", sweep, "needs key (a dotted config key) and values")
-    scenarios = []
-    names: set[str] = set()
-    for i, s in enumerate(scen_raw):
-        sname = s.get("name", f"scenario{i}")
-        for k, v in s.items():
-            if k not in {"name", "label", "config", "paper"}:
-                raise ConfigError(f"scenario.{sname}.{k}", v, "unknown key")
-        for value in values:
-            full = f"{sname}@{value:g}" if value is not None else sname
-            if full in names:
-                raise ConfigError("scenario.name", sname, "appears twice")
-            names.add(full)
-            over = s.get("config", {})
-            if value is not None and sweep_key is not None:
-                over = _set_dotted(over, sweep_key, value)
-            try:
-                # The config loader's own merge, twice: the base over the defaults,
-                # the scenario over the base (a delay table naming its model
-                # replaces the one below it whole, in both).
-                cfg = parse_config(over, default=base_table)
-            except ConfigError as exc:
-                raise ConfigError(f"scenario.{sname}.{exc.key}", exc.value, exc.reason) from None
-            paper = {k: float(v) for k, v in s.get("paper", {}).items()}
-            label = str(s.get("label", sname))
-            if value is not None:
-                label = f"{label} @ {value:g}"
-            scenarios.append(Scenario(full, label, cfg, paper, value))
+    scenarios, sweep_key = _parse_scenarios(raw)
     return Experiment(
         name=str(name),
         seeds=seeds,
@@ -608,6 +614,62 @@ def _one_blas_thread() -> None:
     threadpool_limits(1)
 
 
+#: Per scenario, per seed: each estimator's metrics.
+PerSeed = dict[str, list[dict[str, dict[str, float]]]]
+
+
+def _run_live(
+    exp: Experiment,
+    jobs: list[tuple[Scenario, int]],
+    tmp: Path,
+    per_seed: PerSeed,
+    first: dict[str, RunOutcome],
+    progress: Progress,
+) -> dict[str, list[float]]:
+    """Run the live jobs one at a time (the three processes need the machine);
+    fill ``per_seed`` and ``first``; the AS-EKF RMSE offline on each live trajectory."""
+    live_offline: dict[str, list[float]] = {}
+    for sc, seed in jobs:
+        metrics, traj_csv = run_live(exp, sc, seed, tmp)
+        replayed = run_offline(exp, sc, seed, read_trajectory(traj_csv))
+        live_offline.setdefault(sc.name, []).append(
+            replayed.metrics["asekf"]["rmse_mm"] if "asekf" in replayed.metrics else math.nan
+        )
+        per_seed[sc.name][seed] = metrics
+        if seed == 0:
+            first[sc.name] = replayed
+        progress.step(f"{sc.name} seed {seed}")
+    return live_offline
+
+
+def _run_offline(
+    exp: Experiment,
+    jobs: list[tuple[Scenario, int]],
+    recorded: Trajectory | None,
+    per_seed: PerSeed,
+    first: dict[str, RunOutcome],
+    progress: Progress,
+) -> None:
+    """Run the offline jobs, one process per core; fill ``per_seed`` and ``first``.
+
+    Offline runs are independent and deterministic: each draws from its own
+    (seed, scenario) generator, so the results do not depend on how the runs
+    are spread over the workers."""
+    workers = max(1, min(len(jobs), os.cpu_count() or 1))
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_one_blas_thread) as pool:
+        futures = {
+            pool.submit(run_offline, exp, sc, seed, recorded): (sc, seed) for sc, seed in jobs
+        }
+        for fut in as_completed(futures):
+            sc, seed = futures[fut]
+            oc = fut.result()
+            per_seed[sc.name][seed] = oc.metrics
+            if seed == 0:
+                first[sc.name] = oc
+            progress.step(f"{sc.name} seed {seed}")
+
+
 def run_experiment(
     exp: Experiment,
     out: Path,
@@ -626,44 +688,14 @@ def run_experiment(
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         progress = Progress(len(exp.scenarios) * exp.seeds)
-        per_seed: dict[str, list[dict[str, dict[str, float]]]] = {
-            sc.name: [{} for _ in range(exp.seeds)] for sc in exp.scenarios
-        }
+        per_seed: PerSeed = {sc.name: [{} for _ in range(exp.seeds)] for sc in exp.scenarios}
         first: dict[str, RunOutcome] = {}
         live_offline: dict[str, list[float]] = {}
         jobs = [(sc, seed) for sc in exp.scenarios for seed in range(exp.seeds)]
         if mode == "live":
-            # One live run at a time: the three processes need the machine.
-            for sc, seed in jobs:
-                metrics, traj_csv = run_live(exp, sc, seed, tmp)
-                replayed = run_offline(exp, sc, seed, read_trajectory(traj_csv))
-                live_offline.setdefault(sc.name, []).append(
-                    replayed.metrics["asekf"]["rmse_mm"]
-                    if "asekf" in replayed.metrics
-                    else math.nan
-                )
-                per_seed[sc.name][seed] = metrics
-                if seed == 0:
-                    first[sc.name] = replayed
-                progress.step(f"{sc.name} seed {seed}")
+            live_offline = _run_live(exp, jobs, tmp, per_seed, first, progress)
         else:
-            # Offline runs are independent and deterministic: one process per core.
-            # Each run draws from its own (seed, scenario) generator, so the
-            # results do not depend on how the runs are spread.
-            workers = max(1, min(len(jobs), os.cpu_count() or 1))
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_one_blas_thread) as pool:
-                futures = {
-                    pool.submit(run_offline, exp, sc, seed, recorded): (sc, seed)
-                    for sc, seed in jobs
-                }
-                for fut in as_completed(futures):
-                    sc, seed = futures[fut]
-                    oc = fut.result()
-                    per_seed[sc.name][seed] = oc.metrics
-                    if seed == 0:
-                        first[sc.name] = oc
-                    progress.step(f"{sc.name} seed {seed}")
+            _run_offline(exp, jobs, recorded, per_seed, first, progress)
         results = aggregate(exp, per_seed)
         report: dict[str, Any] = {
             "schema": 1,
