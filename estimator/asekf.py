@@ -105,7 +105,7 @@ class AsEkf(EstimatorBase):
         return self._X[order].reshape(-1), self._P[np.ix_(idx, idx)]
 
     # -- filter ----------------------------------------------------------------
-    def predict(self, u: np.ndarray, dt_s: float) -> None:
+    def _predict(self, u: np.ndarray, dt_s: float) -> None:
         u = np.asarray(u, dtype=float)
         old = self._head
         new = (old + 1) % self._m
@@ -121,7 +121,6 @@ class AsEkf(EstimatorBase):
         P[k : k + 3, k : k + 3] = 0.5 * (top + top.T)
         self._X[new] = motion.step(self._X[old], u, dt_s)
         self._head = new
-        self.stats.predicts += 1
         self._flush_tiny(self.stats.predicts % FLUSH_EVERY)
 
     def _flush_tiny(self, band: int) -> None:

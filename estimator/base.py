@@ -5,9 +5,22 @@ tick with the command applied in that tick, :meth:`Estimator.update` with each
 measurement and its lag in ticks (0 = taken now). It never reads a clock, never
 sleeps, never logs: callers do that.
 
-Admission, decided here once for every estimator (:meth:`EstimatorBase.update_batch`):
+Admission, decided here once for every estimator (:meth:`EstimatorBase.predict`,
+:meth:`EstimatorBase.update_batch`), so that nothing a network or a caller hands
+over can leave the state non-finite:
 
-* a measurement with a non-finite value is refused and counted;
+* a command with a non-finite or absurd value (beyond
+  :data:`~estimator.motion.ABSURD_LINEAR_MPS`, :data:`~estimator.motion.ABSURD_ANGULAR_RADPS`)
+  is refused and counted; the tick is predicted with the last valid command,
+  as the robot's gate keeps applying it (a tick cannot be skipped: the
+  augmented state moves on with time);
+* a measurement with a non-finite value, or a position beyond
+  :data:`MAX_ABS_POSITION_M` (no room is that large; a finite 1e308 would
+  overflow the update), is refused and counted;
+* a lag that is not a finite number is refused; a fractional lag is rounded to
+  the nearest tick (half up), not truncated;
+* measurements, lags and ``seq`` values that do not pair up (a batch of more
+  lags than measurements) are refused, counted as malformed, never guessed at;
 * a duplicate (a ``seq`` already fused, as a duplicating link delivers) is
   applied once; later copies are counted and skipped;
 * a lag beyond the estimator's horizon is refused and counted;
@@ -30,10 +43,16 @@ from typing import Protocol
 
 import numpy as np
 
+from estimator import motion
+
 #: How many recent measurement ``seq`` values are remembered to skip duplicates.
 DEDUP_WINDOW = 4096
 #: Refusals in a row after which the gate opens for as many measurements.
 GATE_LOCKOUT = 100
+#: Largest |x| or |y| of a measurement taken as a position (m).
+MAX_ABS_POSITION_M = 1e6
+#: Largest |yaw| of a measurement (rad): any angle is wrapped, an absurd one refused.
+MAX_ABS_YAW_RAD = 1e3
 
 
 @dataclass
@@ -43,6 +62,8 @@ class EstimatorStats:
     predicts: int = 0
     updates: int = 0
     rejected_nonfinite: int = 0
+    rejected_malformed: int = 0
+    rejected_commands: int = 0
     rejected_lag: int = 0
     rejected_gate: int = 0
     gate_recoveries: int = 0
@@ -56,6 +77,8 @@ class EstimatorStats:
             "predicts": self.predicts,
             "updates": self.updates,
             "rejected_nonfinite": self.rejected_nonfinite,
+            "rejected_malformed": self.rejected_malformed,
+            "rejected_commands": self.rejected_commands,
             "rejected_lag": self.rejected_lag,
             "rejected_gate": self.rejected_gate,
             "gate_recoveries": self.gate_recoveries,
@@ -122,6 +145,16 @@ def nis3(y: np.ndarray, S: np.ndarray) -> float:
     return q / det
 
 
+def _tick(lag: object) -> int | None:
+    """A lag as a whole number of ticks, rounded half up; None if it is not a
+    finite number."""
+    try:
+        f = float(lag)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return None
+    return math.floor(f + 0.5) if math.isfinite(f) else None
+
+
 class EstimatorBase:
     """Shared parts of the estimators: counters, admission, gating, batching.
 
@@ -141,6 +174,30 @@ class EstimatorBase:
         self._seen_order: deque[int] = deque()
         self._refused_in_row = 0
         self._ungated_left = 0
+        self._last_u = np.zeros(2)
+
+    def predict(self, u: np.ndarray, dt_s: float) -> None:
+        """Advance one tick of ``dt_s`` (s) with command ``u`` = (linear m/s,
+        angular rad/s); a refused command is replaced by the last valid one."""
+        try:
+            v, w = float(u[0]), float(u[1])
+        except (TypeError, ValueError, IndexError):
+            v = w = math.nan
+        if (
+            math.isfinite(v)
+            and math.isfinite(w)
+            and abs(v) <= motion.ABSURD_LINEAR_MPS
+            and abs(w) <= motion.ABSURD_ANGULAR_RADPS
+        ):
+            self._last_u = np.array((v, w))
+        else:
+            self.stats.rejected_commands += 1
+        self._predict(self._last_u, dt_s)
+        self.stats.predicts += 1
+
+    def _predict(self, u: np.ndarray, dt_s: float) -> None:  # pragma: no cover - abstract
+        """Advance one tick with an admitted command (2,)."""
+        raise NotImplementedError
 
     def update(self, z: np.ndarray, lag_steps: int, seq: int | None = None) -> bool:
         zs = np.asarray(z, dtype=float).reshape(1, -1)
@@ -149,26 +206,42 @@ class EstimatorBase:
     def update_batch(
         self, zs: np.ndarray, lags: Sequence[int], seqs: Sequence[int] | None = None
     ) -> int:
-        zs = np.asarray(zs, dtype=float)
+        try:
+            zs = np.asarray(zs, dtype=float)
+        except (TypeError, ValueError):
+            self.stats.rejected_malformed += max(len(lags), 1)
+            return 0
         # Plain floats: for the one or two rows of a tick, numpy's per-call
         # overhead would cost more than the check itself.
-        rows = zs.tolist() if zs.ndim == 2 and zs.shape[1] == 3 else [[math.nan]] * len(zs)
+        rows = zs.tolist() if zs.ndim == 2 and zs.shape[1] == 3 else []
+        n = len(lags) if seqs is None else min(len(lags), len(seqs))
+        unpaired = max(len(lags), len(rows), len(seqs) if seqs is not None else 0) - min(
+            n, len(rows)
+        )
+        self.stats.rejected_malformed += unpaired
         keep: list[int] = []
-        for i, lag in enumerate(lags):
+        kept_lags: list[int] = []
+        for i in range(min(n, len(rows))):
             r = rows[i]
-            if not (math.isfinite(r[0]) and math.isfinite(r[1]) and math.isfinite(r[2])):
+            if not (math.isfinite(r[0]) and math.isfinite(r[1]) and math.isfinite(r[2])) or (
+                abs(r[0]) > MAX_ABS_POSITION_M
+                or abs(r[1]) > MAX_ABS_POSITION_M
+                or abs(r[2]) > MAX_ABS_YAW_RAD
+            ):
                 self.stats.rejected_nonfinite += 1
                 continue
-            if lag < 0 or (self.max_lag is not None and lag > self.max_lag):
+            lag = _tick(lags[i])
+            if lag is None or lag < 0 or (self.max_lag is not None and lag > self.max_lag):
                 self.stats.rejected_lag += 1
                 continue
             if seqs is not None and self._duplicate(int(seqs[i])):
                 self.stats.duplicates += 1
                 continue
             keep.append(i)
+            kept_lags.append(lag)
         if not keep:
             return 0
-        fused = self._fuse(zs[keep], [int(lags[i]) for i in keep])
+        fused = self._fuse(zs[keep], kept_lags)
         self.stats.updates += fused
         return fused
 

@@ -91,13 +91,12 @@ class Ekf(EstimatorBase):
             raise ValueError(f"lag {lag_steps} outside the kept history")
         return self._history[-lag_steps].copy()
 
-    def predict(self, u: np.ndarray, dt_s: float) -> None:
+    def _predict(self, u: np.ndarray, dt_s: float) -> None:
         self._history.append(self.x)
         self._f._u = np.asarray(u, dtype=float)
         self._f._dt_s = dt_s
         self._f.F = motion.jacobian(self.x, self._f._u, dt_s)
         self._f.predict()
-        self.stats.predicts += 1
 
     def _fuse(self, zs: np.ndarray, lags: list[int]) -> int:
         fused = 0

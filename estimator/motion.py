@@ -13,6 +13,10 @@ import numpy as np
 
 #: State dimension (x, y, yaw).
 DIM_X = 3
+#: Speeds no robot of this kind is ever asked for in earnest (m/s, rad/s): a
+#: command beyond them is a bug or an attack, refused rather than clamped.
+ABSURD_LINEAR_MPS = 100.0
+ABSURD_ANGULAR_RADPS = 100.0
 
 
 def wrap_angle(a: float) -> float:

@@ -146,7 +146,7 @@ class ReplayEkf(EstimatorBase):
               P[3] - kp(1, 1), P[4] - kp(1, 2), P[5] - kp(2, 2))  # fmt: skip
         return xn, Pn
 
-    def predict(self, u: np.ndarray, dt_s: float) -> None:
+    def _predict(self, u: np.ndarray, dt_s: float) -> None:
         m = self._m
         cur = self._tick % m
         ut = (float(u[0]), float(u[1]))
@@ -156,7 +156,6 @@ class ReplayEkf(EstimatorBase):
         nxt = self._tick % m
         self._xs[nxt], self._Ps[nxt] = x, P
         self._meas[nxt] = []
-        self.stats.predicts += 1
 
     def _fuse(self, zs: np.ndarray, lags: list[int]) -> int:
         fused = 0
@@ -245,12 +244,11 @@ class DeadReckoning(_NewestMeasurement):
             raise ValueError(f"lag {lag_steps} outside 0..{self.N}")
         return self._hist[(self._tick - lag_steps) % (self.N + 1)].copy()
 
-    def predict(self, u: np.ndarray, dt_s: float) -> None:
+    def _predict(self, u: np.ndarray, dt_s: float) -> None:
         self._u[self._tick % (self.N + 1)] = u
         self._x = motion.step(self._x, np.asarray(u, dtype=float), dt_s)
         self._tick += 1
         self._hist[self._tick % (self.N + 1)] = self._x
-        self.stats.predicts += 1
 
     def _fuse(self, zs: np.ndarray, lags: list[int]) -> int:
         i = self._take_newest(lags)
@@ -282,9 +280,8 @@ class DelayedMeasurement(_NewestMeasurement):
         """The newest measurement (it has no history of its own)."""
         return self.x
 
-    def predict(self, u: np.ndarray, dt_s: float) -> None:
+    def _predict(self, u: np.ndarray, dt_s: float) -> None:
         self._tick += 1
-        self.stats.predicts += 1
 
     def _fuse(self, zs: np.ndarray, lags: list[int]) -> int:
         i = self._take_newest(lags)
