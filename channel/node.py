@@ -49,6 +49,7 @@ Decisions made here:
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -59,7 +60,6 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-import msgpack
 import numpy as np
 import zenoh
 
@@ -78,7 +78,15 @@ from tp_common.model.delays import DelayModel
 from tp_common.model.loss import LossModel
 from tp_common.ratelimit import KeyedBuckets, LogThrottle
 from tp_common.session import open_session
-from tp_common.wire import OPERATOR, REMOTE, Keys
+from tp_common.wire import (
+    OPERATOR,
+    REMOTE,
+    ChannelStats,
+    ConfigCounters,
+    Keys,
+    LinkCounters,
+    encode_channel_stats,
+)
 
 log = logging.getLogger("tp-channel")
 
@@ -116,19 +124,23 @@ class LinkStats:
     duplicated: int = 0
     release: ReleaseStats = field(default_factory=ReleaseStats)
 
-    def summary(self) -> dict[str, float | int]:
+    def counters(self) -> LinkCounters:
         """Counters and release-error figures over the whole run (errors in µs)."""
         p50, p99 = self.release.percentiles_s((50.0, 99.0))
-        return {
-            "received": self.received,
-            "forwarded": self.release.released,
-            "lost": self.lost,
-            "duplicated": self.duplicated,
-            "late": self.release.late,
-            "release_error_p50_us": p50 * 1e6,
-            "release_error_p99_us": p99 * 1e6,
-            "release_error_max_us": self.release.max_error_s * 1e6,
-        }
+        return LinkCounters(
+            received=self.received,
+            forwarded=self.release.released,
+            lost=self.lost,
+            duplicated=self.duplicated,
+            late=self.release.late,
+            release_error_p50_us=p50 * 1e6,
+            release_error_p99_us=p99 * 1e6,
+            release_error_max_us=self.release.max_error_s * 1e6,
+        )
+
+    def summary(self) -> dict[str, float | int]:
+        """:meth:`counters` as a map, for the console."""
+        return dataclasses.asdict(self.counters())
 
 
 def link_rngs(seed: int, robot_id: str) -> dict[str, np.random.Generator]:
@@ -469,12 +481,16 @@ class RobotChannel:
         }
         self.config = ConfigService(cfg, self.links)
 
-    def summary(self) -> dict[str, object]:
+    def stats_message(self, seq: int, stamp_ns: int) -> ChannelStats:
         """What ``channel/stats`` carries: each direction's counters and the
-        configuration requests."""
-        out: dict[str, object] = {n: link.stats.summary() for n, link in self.links.items()}
-        out["config"] = self.config.summary()
-        return out
+        configuration requests, under the header ``seq`` and ``stamp_ns``."""
+        return ChannelStats(
+            seq,
+            stamp_ns,
+            downlink=self.links["downlink"].stats.counters(),
+            uplink=self.links["uplink"].stats.counters(),
+            config=ConfigCounters(**self.config.summary()),
+        )
 
     def close(self) -> None:
         """Stop publishing."""
@@ -503,6 +519,8 @@ class Channel:
         #: Messages of robots beyond :data:`MAX_ROBOTS`, dropped.
         self.unserved = 0
         self._stats_pubs: dict[str, zenoh.Publisher] = {}
+        #: The next ``seq`` of each robot's ``channel/stats``.
+        self._stats_seq: dict[str, int] = {}
         self._decls: list[zenoh.Subscriber[None] | zenoh.Queryable[None]] = []
         if robots is None:
             for name, src, _ in DIRECTIONS:
@@ -586,11 +604,14 @@ class Channel:
         with self._lock:
             robots = list(self.robots.values())
         for rc in robots:
-            pub = self._stats_pubs.get(rc.keys.robot_id)
+            robot_id = rc.keys.robot_id
+            pub = self._stats_pubs.get(robot_id)
             if pub is None:
                 pub = self._session.declare_publisher(f"{rc.keys.root}/channel/stats")
-                self._stats_pubs[rc.keys.robot_id] = pub
-            pub.put(msgpack.packb(rc.summary()))
+                self._stats_pubs[robot_id] = pub
+            seq = self._stats_seq.get(robot_id, 0)
+            self._stats_seq[robot_id] = seq + 1
+            pub.put(encode_channel_stats(rc.stats_message(seq, time.time_ns())))
 
     def close(self) -> None:
         """Stop receiving and answering; messages not yet due are discarded."""

@@ -14,7 +14,8 @@ import math
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
 from typing import Any
 
 import msgpack
@@ -499,6 +500,241 @@ def decode_collision(payload: bytes) -> Collision:
     if not isinstance(obstacle, str) or len(obstacle) > 128:
         raise WireError("bad obstacle")
     return Collision(seq=seq, stamp_ns=stamp, step=_int(m, "step"), count=count, obstacle=obstacle)
+
+
+#: Most entries of a stats message's ``section_us`` a decoder accepts.
+MAX_SECTIONS = 64
+#: Longest name of a loop section in ``section_us`` (characters).
+MAX_SECTION_CHARS = 64
+
+
+@dataclass(frozen=True, slots=True)
+class RemoteStats:
+    """The robot's loop statistics (``topic = stats``), once a second.
+
+    Informative: a decoder ignores fields it does not know, so fields may be added.
+
+    Attributes
+    ----------
+    seq, stamp_ns:
+        Header; ``stamp_ns`` is the stamp of the step the figures end with.
+    step:
+        Remote simulation step the figures end with.
+    period_p50_ms, period_p99_ms:
+        Percentiles of the absolute period error over the last second (ms).
+    deadline_misses:
+        Periods longer than two nominal ones, since the start.
+    cpu_share:
+        The robot process's CPU time over wall time in the last second (its
+        camera renderer excluded).
+    section_us:
+        Mean time per step of each section of the loop over the last second (µs).
+    odom_sent, camera_frames, camera_skipped, collisions, watchdog_trips, bad_messages:
+        Counters since the start.
+    estop_latched:
+        Whether the emergency stop is latched.
+    """
+
+    seq: int
+    stamp_ns: int
+    step: int
+    period_p50_ms: float
+    period_p99_ms: float
+    deadline_misses: int
+    cpu_share: float
+    section_us: Mapping[str, float]
+    odom_sent: int
+    camera_frames: int
+    camera_skipped: int
+    collisions: int
+    watchdog_trips: int
+    estop_latched: bool
+    bad_messages: int
+
+
+def encode_remote_stats(s: RemoteStats) -> bytes:
+    """Encode :class:`RemoteStats` as a v1 msgpack map."""
+    return _pack(
+        {
+            "ver": WIRE_VERSION,
+            "seq": s.seq,
+            "stamp_ns": s.stamp_ns,
+            "step": s.step,
+            "period_p50_ms": s.period_p50_ms,
+            "period_p99_ms": s.period_p99_ms,
+            "deadline_misses": s.deadline_misses,
+            "cpu_share": s.cpu_share,
+            "section_us": dict(s.section_us),
+            "odom_sent": s.odom_sent,
+            "camera_frames": s.camera_frames,
+            "camera_skipped": s.camera_skipped,
+            "collisions": s.collisions,
+            "watchdog_trips": s.watchdog_trips,
+            "estop_latched": s.estop_latched,
+            "bad_messages": s.bad_messages,
+        }
+    )
+
+
+def _count(m: dict[str, Any], key: str) -> int:
+    v = _int(m, key)
+    if v < 0:
+        raise WireError(f"negative {key}")
+    return v
+
+
+def _sections(m: dict[str, Any]) -> dict[str, float]:
+    raw = m.get("section_us")
+    if not isinstance(raw, dict) or len(raw) > MAX_SECTIONS:
+        raise WireError("bad section_us")
+    if not all(isinstance(k, str) and len(k) <= MAX_SECTION_CHARS for k in raw):
+        raise WireError("bad section_us")
+    return {k: _float(raw, k) for k in raw}
+
+
+def decode_remote_stats(payload: bytes) -> RemoteStats:
+    """Decode and validate the robot's loop statistics; unknown fields are ignored.
+
+    Raises
+    ------
+    WireError
+        If the payload is not a v1 stats message with every field of
+        :class:`RemoteStats`, finite and of its type.
+    """
+    m = _unpack(payload)
+    seq, stamp = _header(m)
+    latched = m.get("estop_latched")
+    if type(latched) is not bool:
+        raise WireError("bad estop_latched")
+    return RemoteStats(
+        seq=seq,
+        stamp_ns=stamp,
+        step=_count(m, "step"),
+        period_p50_ms=_float(m, "period_p50_ms"),
+        period_p99_ms=_float(m, "period_p99_ms"),
+        deadline_misses=_count(m, "deadline_misses"),
+        cpu_share=_float(m, "cpu_share"),
+        section_us=_sections(m),
+        odom_sent=_count(m, "odom_sent"),
+        camera_frames=_count(m, "camera_frames"),
+        camera_skipped=_count(m, "camera_skipped"),
+        collisions=_count(m, "collisions"),
+        watchdog_trips=_count(m, "watchdog_trips"),
+        estop_latched=latched,
+        bad_messages=_count(m, "bad_messages"),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class LinkCounters:
+    """One direction of the channel over the whole run (``downlink`` or ``uplink``).
+
+    ``late`` counts releases more than 1 ms after their target; the release
+    errors (realized minus target release time) are in µs.
+    """
+
+    received: int
+    forwarded: int
+    lost: int
+    duplicated: int
+    late: int
+    release_error_p50_us: float
+    release_error_p99_us: float
+    release_error_max_us: float
+
+
+@dataclass(frozen=True, slots=True)
+class ConfigCounters:
+    """The channel's configuration requests: applied (``updates``), refused as
+    bad (``refused``), valid but changing nothing (``unchanged``), refused unread
+    (``limited``)."""
+
+    updates: int
+    refused: int
+    unchanged: int
+    limited: int
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelStats:
+    """One robot's channel counters (``<ns>/<robot>/channel/stats``), about once a second.
+
+    Informative: a decoder ignores fields it does not know, so fields may be added.
+    """
+
+    seq: int
+    stamp_ns: int
+    downlink: LinkCounters
+    uplink: LinkCounters
+    config: ConfigCounters
+
+
+def encode_channel_stats(s: ChannelStats) -> bytes:
+    """Encode :class:`ChannelStats` as a v1 msgpack map of maps."""
+    return _pack(
+        {
+            "ver": WIRE_VERSION,
+            "seq": s.seq,
+            "stamp_ns": s.stamp_ns,
+            "downlink": _as_map(s.downlink),
+            "uplink": _as_map(s.uplink),
+            "config": _as_map(s.config),
+        }
+    )
+
+
+def _as_map(obj: LinkCounters | ConfigCounters) -> dict[str, Any]:
+    return {f.name: getattr(obj, f.name) for f in fields(obj)}
+
+
+def _submap(m: dict[str, Any], key: str) -> dict[str, Any]:
+    sub = m.get(key)
+    if not isinstance(sub, dict):
+        raise WireError(f"bad {key}")
+    return sub
+
+
+def _link_counters(m: dict[str, Any], key: str) -> LinkCounters:
+    sub = _submap(m, key)
+    try:
+        return LinkCounters(
+            received=_count(sub, "received"),
+            forwarded=_count(sub, "forwarded"),
+            lost=_count(sub, "lost"),
+            duplicated=_count(sub, "duplicated"),
+            late=_count(sub, "late"),
+            release_error_p50_us=_float(sub, "release_error_p50_us"),
+            release_error_p99_us=_float(sub, "release_error_p99_us"),
+            release_error_max_us=_float(sub, "release_error_max_us"),
+        )
+    except WireError as exc:
+        raise WireError(f"{key}: {exc.reason}") from None
+
+
+def decode_channel_stats(payload: bytes) -> ChannelStats:
+    """Decode and validate a robot's channel counters; unknown fields are ignored.
+
+    Raises
+    ------
+    WireError
+        If the payload is not a v1 channel stats message with both directions'
+        counters and the configuration counters, each of its type.
+    """
+    m = _unpack(payload)
+    seq, stamp = _header(m)
+    downlink = _link_counters(m, "downlink")
+    uplink = _link_counters(m, "uplink")
+    sub = _submap(m, "config")
+    try:
+        config = ConfigCounters(
+            updates=_count(sub, "updates"),
+            refused=_count(sub, "refused"),
+            unchanged=_count(sub, "unchanged"),
+            limited=_count(sub, "limited"),
+        )
+    except WireError as exc:
+        raise WireError(f"config: {exc.reason}") from None
+    return ChannelStats(seq, stamp, downlink, uplink, config)
 
 
 class BadMessages:
