@@ -229,7 +229,7 @@ class Link:
         self.impairer = Impairer(cfg, rng)
         self._session = session
         self._scheduler = scheduler
-        self._dst_prefix = f"{keys.root}/{dst_site}/in/"
+        self._dst_prefix = keys.in_prefix(dst_site)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._pub_lock = threading.Lock()
 
@@ -523,28 +523,29 @@ class Channel:
         self._stats_seq: dict[str, int] = {}
         self._decls: list[zenoh.Subscriber[None] | zenoh.Queryable[None]] = []
         if robots is None:
+            every = Keys(self._ns, ANY_ROBOT)  # a wildcard: subscribers and queryables only
             for name, src, _ in DIRECTIONS:
                 self._decls.append(
                     session.declare_subscriber(
-                        f"{self._ns}/*/{src}/out/**", self._any_robot_handler(name, src)
+                        every.out_prefix(src) + "**", self._any_robot_handler(name, src)
                     )
                 )
             self._decls.append(
-                session.declare_queryable(f"{self._ns}/*/channel/config", self._on_query)
+                session.declare_queryable(every.channel_config, self._on_query)
             )
             return
         for robot_id in robots:
             rc = self._add(robot_id)
             assert rc is not None
             for name, src, _ in DIRECTIONS:
-                prefix = f"{rc.keys.root}/{src}/out/"
+                prefix = rc.keys.out_prefix(src)
                 self._decls.append(
                     session.declare_subscriber(
                         f"{prefix}**", self._one_robot_handler(rc.links[name], len(prefix))
                     )
                 )
             self._decls.append(
-                session.declare_queryable(f"{rc.keys.root}/channel/config", self._answerer(rc))
+                session.declare_queryable(rc.keys.channel_config, self._answerer(rc))
             )
 
     def _add(self, robot_id: str) -> RobotChannel | None:
@@ -597,7 +598,7 @@ class Channel:
         return lambda query: self._answer(query, rc)
 
     def _answer(self, query: zenoh.Query, rc: RobotChannel) -> None:
-        self._control.submit(query, rc.config, f"{rc.keys.root}/channel/config")
+        self._control.submit(query, rc.config, rc.keys.channel_config)
 
     def publish_stats(self) -> None:
         """Publish every robot's counters on ``<ns>/<robot>/channel/stats``."""
@@ -607,7 +608,7 @@ class Channel:
             robot_id = rc.keys.robot_id
             pub = self._stats_pubs.get(robot_id)
             if pub is None:
-                pub = self._session.declare_publisher(f"{rc.keys.root}/channel/stats")
+                pub = self._session.declare_publisher(rc.keys.channel_stats)
                 self._stats_pubs[robot_id] = pub
             seq = self._stats_seq.get(robot_id, 0)
             self._stats_seq[robot_id] = seq + 1

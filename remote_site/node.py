@@ -25,7 +25,7 @@ from contextlib import ExitStack
 import zenoh
 
 from remote_site.camera import CameraWorker
-from remote_site.loop import Outbox, RemoteLoop, Schedule, make_sim
+from remote_site.loop import Outbox, RemoteLoop, make_sim
 from remote_site.safety import CommandGate
 from tp_common.cli import StopFlag
 from tp_common.config import RunConfig
@@ -205,4 +205,4 @@ def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int
     return 0
 
 
-__all__ = ["CATCH_UP_S", "Schedule", "Sender", "run_remote"]
+__all__ = ["CATCH_UP_S", "Sender", "run_remote"]

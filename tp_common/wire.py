@@ -70,6 +70,24 @@ class Keys:
         """Liveliness token of the robot."""
         return f"{self.root}/remote/alive"
 
+    @property
+    def channel_config(self) -> str:
+        """The channel's configuration queryable for this robot."""
+        return f"{self.root}/channel/config"
+
+    @property
+    def channel_stats(self) -> str:
+        """The channel's counters for this robot."""
+        return f"{self.root}/channel/stats"
+
+    def out_prefix(self, site: str) -> str:
+        """``<ns>/<robot>/<site>/out/``: what follows it is the topic."""
+        return f"{self.root}/{site}/out/"
+
+    def in_prefix(self, site: str) -> str:
+        """``<ns>/<robot>/<site>/in/``: what follows it is the topic."""
+        return f"{self.root}/{site}/in/"
+
 
 @dataclass(frozen=True, slots=True)
 class Pose:

@@ -11,7 +11,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from remote_site.node import Schedule
+from remote_site.loop import Schedule
 from remote_site.noise import NormalBlocks
 from remote_site.odometry import Odometer
 from remote_site.sim import RobotSim
