@@ -59,6 +59,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+from estimator.motion import ABSURD_ANGULAR_RADPS, ABSURD_LINEAR_MPS
 from tp_common.bounded import LruDict
 from tp_common.config import RobotConfig
 from tp_common.model.drive import DriveLimiter
@@ -69,9 +70,6 @@ log = logging.getLogger("tp-remote")
 
 #: A seq this far below the last one from a sender is a restart, not a reorder.
 MAX_REORDER = 10_000
-#: Larger speeds than these are refused as absurd (m/s, rad/s).
-ABSURD_LINEAR_MPS = 100.0
-ABSURD_ANGULAR_RADPS = 100.0
 #: Most sender ids whose state (command seq, e-stop seq, e-stop holders) is kept.
 MAX_SENDERS = 64
 
