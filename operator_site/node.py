@@ -1,24 +1,23 @@
-"""The operator site process: drives a command source, runs the estimators on the
-late poses, logs the predictive display and reports each estimator's error.
+"""The operator site process: the operator's loop (:mod:`operator_site.loop`)
+wired to Zenoh, the display, the views renderer and the clock.
 
-Decisions made here:
+The loop decides what to command, estimate and draw; this module only moves
+what arrives into it and what it returns out. Decisions made here:
 
-* Every received pose reaches the known-lag AS-EKF with its own lag (from its
-  ``stamp_ns``; the sites' clocks are synchronised, by NTP across hosts),
-  whatever order it arrives in. It is fused as soon as it arrives, not at the
-  next tick: the loop sleeps on the inbox, so the estimate is at most a fusion
-  away from the newest pose.
-* The estimators are driven by the commands as the robot applies them (round-trip
-  compensation, :mod:`operator_site.roundtrip`), and the display shows where
-  the command being sent now will take effect.
-* The EKF baseline fuses each pose as it arrives, as if it were current (the
-  paper's baseline). The naive "delayed measurement" display (``measured``)
-  keeps the newest pose by stamp.
-* Faults: no pose for ``feedback_timeout_s`` -> the display and the log say the
-  feedback is lost (the estimators keep predicting, their covariance growing).
-  The robot's liveliness token gone -> the operator sends zero commands, no
-  longer asks its command source (a scripted path pauses where it was) and says
-  so; the token back -> the source resumes.
+* Poses, truth and camera frames are decoded in Zenoh's threads into an
+  :class:`Inbox`; every pose is kept (each one is fused, with its own lag) and
+  stamped with its arrival on the wall clock, the clock of the poses' stamps;
+  of the camera frames only the newest by stamp is kept (a late frame is not
+  worth drawing after a newer one).
+* Commands are published at real-time priority, express (not batched), and
+  block rather than drop under congestion: a command is small, and a dropped
+  one is a tick the robot drives on the last.
+* The loop ticks on absolute deadlines from the start, on the wall clock the
+  measurement lags come from, and between ticks sleeps on the inbox: a pose is
+  fused as soon as it arrives, so the estimate is at most a fusion away from
+  the newest pose.
+* Ticks the loop could not keep up with (a stalled machine) are handed to the
+  loop to predict (:meth:`OperatorLoop.catch_up`), not dropped, and counted.
 * Malformed messages are dropped and counted per topic (:class:`BadMessages`);
   valid ones are counted too, in ``metrics.json``.
 """
@@ -33,27 +32,23 @@ import secrets
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
-from estimator.base import Estimator
 from operator_site.display import Display
-from operator_site.estimators import make_estimators
-from operator_site.metrics import format_table, interpolate_truth, pose_errors
-from operator_site.roundtrip import CommandTimeline
+from operator_site.loop import SAMPLES_KEPT, Arrival, OperatorLoop, TickInput, TickOutput
+from operator_site.metrics import format_table
+from operator_site.report import evaluate, percentiles
 from operator_site.sources import CommandSource, make_source
 from operator_site.views import Views
 from tp_common.cli import StopFlag
 from tp_common.config import RunConfig
-from tp_common.model.drive import DriveLimiter
-from tp_common.model.room import ScriptedPath
 from tp_common.session import open_session
 from tp_common.timing import RateLoop
-from tp_common.trajectory import Trajectory, write_trajectory
+from tp_common.trajectory import write_trajectory
 from tp_common.wire import (
     OPERATOR,
     BadMessages,
@@ -69,17 +64,6 @@ from tp_common.wire import (
 
 log = logging.getLogger("tp-operator")
 
-#: Ring of received pose seqs the downlink loss is counted in.
-SEQ_RING = 4096
-#: Window (s) of the downlink loss, and how far behind the newest pose it ends
-#: (so that late poses of a reordering link have arrived).
-LOSS_WINDOW_S = 1.0
-LOSS_LAG_S = 0.5
-#: Recent samples (latencies, realised delays) kept for the percentiles at exit.
-SAMPLES_KEPT = 100_000
-#: Scheduling delay of this loop the estimators' horizon allows for (s): a pose
-#: fused this much later than it arrived is still used.
-LOOP_JITTER_S = 0.05
 #: How long to wait for the operator's renderer to come up (s).
 VIEWS_START_TIMEOUT_S = 30.0
 
@@ -102,26 +86,24 @@ class Inbox:
     def __init__(self, bad: BadMessages) -> None:
         self._bad = bad
         self._lock = threading.Lock()
-        self.poses: deque[tuple[Pose, int]] = deque()
-        self.truth: list[tuple[int, float, float, float, int]] = []
+        self.poses: deque[Arrival] = deque()
+        self.truth: list[Pose] = []
         self.frame: CameraFrame | None = None
         self.first_pose = threading.Event()
         self.wake = threading.Event()
         self.received: dict[str, int] = {"pose": 0, "truth": 0, "camera": 0}
-        self.last_pose_mono = math.nan
 
     def on_pose(self, sample: zenoh.Sample) -> None:
         """Subscriber callback of the delayed poses."""
-        arrived = time.perf_counter_ns()
+        arrived = time.time_ns()
         try:
             pose = decode_pose(sample.payload.to_bytes())
         except WireError as exc:
             self._bad.drop("pose", exc.reason)
             return
         with self._lock:
-            self.poses.append((pose, arrived))
+            self.poses.append(Arrival(pose, arrived))
             self.received["pose"] += 1
-            self.last_pose_mono = time.monotonic()
         self.first_pose.set()
         self.wake.set()
 
@@ -133,7 +115,7 @@ class Inbox:
             self._bad.drop("truth", exc.reason)
             return
         with self._lock:
-            self.truth.append((p.stamp_ns, p.x, p.y, p.yaw, p.cmd_seq))
+            self.truth.append(p)
             self.received["truth"] += 1
 
     def on_camera(self, sample: zenoh.Sample) -> None:
@@ -148,12 +130,17 @@ class Inbox:
             if self.frame is None or frame.stamp_ns > self.frame.stamp_ns:
                 self.frame = frame
 
-    def drain(self) -> list[tuple[Pose, int]]:
-        """All poses received since the last call, with their arrival times
-        (``perf_counter_ns``)."""
+    def drain(self) -> list[Arrival]:
+        """All poses received since the last call, with their arrival times."""
         with self._lock:
             out = list(self.poses)
             self.poses.clear()
+        return out
+
+    def take_truth(self) -> list[Pose]:
+        """The truth poses received since the last call, in arrival order."""
+        with self._lock:
+            out, self.truth = self.truth, []
         return out
 
     def take_frame(self) -> CameraFrame | None:
@@ -162,52 +149,19 @@ class Inbox:
             f, self.frame = self.frame, None
         return f
 
-    def latest_truth(self) -> np.ndarray | None:
-        """The newest truth pose (3,) received, if any."""
-        with self._lock:
-            last = self.truth[-1] if self.truth else None
-        return None if last is None else np.array(last[1:4])
-
-    def truth_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Truth stamps (ns), poses (k, 3) and applied ``cmd_seq`` (k,), in stamp order."""
-        with self._lock:
-            rows = sorted(self.truth)
-        if not rows:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
-        stamps = np.array([r[0] for r in rows], dtype=np.int64)
-        poses = np.array([r[1:4] for r in rows], dtype=float)
-        cmd_seq = np.array([r[4] for r in rows], dtype=np.int64)
-        return stamps, poses, cmd_seq
-
-    def feedback_age_s(self) -> float:
-        """Time since the last pose arrived (s)."""
-        with self._lock:
-            last = self.last_pose_mono
-        return time.monotonic() - last
-
 
 class RobotPresence:
     """The robot's liveliness token, watched from Zenoh's threads."""
 
     def __init__(self) -> None:
-        self._alive = threading.Event()
         self.changes: deque[bool] = deque()
         self._lock = threading.Lock()
 
     def on_token(self, sample: zenoh.Sample) -> None:
         """Liveliness subscriber callback: the token appeared or went away."""
         alive = sample.kind == zenoh.SampleKind.PUT
-        if alive:
-            self._alive.set()
-        else:
-            self._alive.clear()
         with self._lock:
             self.changes.append(alive)
-
-    @property
-    def alive(self) -> bool:
-        """Whether the robot's token is there."""
-        return self._alive.is_set()
 
     def take_changes(self) -> list[bool]:
         """Changes since the last call (True: appeared)."""
@@ -215,36 +169,6 @@ class RobotPresence:
             out = list(self.changes)
             self.changes.clear()
         return out
-
-
-class Recorder:
-    """Per-tick records in arrays that grow as needed (runs of unknown length)."""
-
-    def __init__(self, names: tuple[str, ...], capacity: int) -> None:
-        self.n = 0
-        self.tick_ns = np.zeros(capacity, dtype=np.int64)
-        self.applied = np.zeros((capacity, 2))
-        self.tracks = {n: np.full((capacity, 3), np.nan) for n in names}
-
-    def _grow(self) -> None:
-        cap = 2 * len(self.tick_ns)
-        self.tick_ns = np.resize(self.tick_ns, cap)
-        self.applied = np.resize(self.applied, (cap, 2))
-        for n, tr in self.tracks.items():
-            grown = np.full((cap, 3), np.nan)
-            grown[: len(tr)] = tr
-            self.tracks[n] = grown
-
-    def add(self, tick_ns: int, applied: np.ndarray, estimates: dict[str, np.ndarray]) -> None:
-        """Record one tick."""
-        if self.n == len(self.tick_ns):
-            self._grow()
-        i = self.n
-        self.tick_ns[i] = tick_ns
-        self.applied[i] = applied
-        for name, x in estimates.items():
-            self.tracks[name][i] = x
-        self.n += 1
 
 
 def _new_run_dir(out_dir: Path) -> Path:
@@ -264,19 +188,6 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
-
-
-def _percentiles(values: Iterable[float], scale: float = 1.0) -> dict[str, float]:
-    a = np.fromiter(values, dtype=float) * scale
-    if a.size == 0:
-        return {"n": 0, "mean": math.nan, "p50": math.nan, "p99": math.nan, "max": math.nan}
-    return {
-        "n": int(a.size),
-        "mean": float(a.mean()),
-        "p50": float(np.percentile(a, 50)),
-        "p99": float(np.percentile(a, 99)),
-        "max": float(a.max()),
-    }
 
 
 def run_operator(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> int:
@@ -304,44 +215,94 @@ def run_operator(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> int
     return 0
 
 
-class _Link:
-    """What the operator knows of the link: delays, loss, feedback and presence."""
+class _Station:
+    """One run's wiring around the loop: Zenoh in (the inbox, the robot's
+    presence) and out (the command publisher), the display, the views renderer,
+    and what only the live loop measures (its timing, the fusion latency)."""
 
-    def __init__(self, rate_hz: float) -> None:
-        self.rate = rate_hz
-        self.seq_ring = np.full(SEQ_RING, -1, dtype=np.int64)
-        self.newest_seq = -1
-        self.first_seq = 0
-        self.newest_stamp = 0
-        self.downlink_s: deque[float] = deque(maxlen=SAMPLES_KEPT)
-        self.uplink_s: deque[float] = deque(maxlen=SAMPLES_KEPT)
-        self.lag_sum = 0.0
-        self.lag_n = 0
-        self.feedback_lost = False
-        self.feedback_losses = 0
-        self.robot_gone = False
-        self.robot_losses = 0
+    def __init__(
+        self,
+        run_dir: Path,
+        inbox: Inbox,
+        presence: RobotPresence,
+        cmd_pub: zenoh.Publisher,
+        display: Display,
+        views: Views | None,
+        bad: BadMessages,
+        rate_hz: float,
+    ) -> None:
+        self.run_dir = run_dir
+        self.inbox = inbox
+        self.presence = presence
+        self.display = display
+        self.views = views
+        self.bad = bad
+        self._cmd_pub = cmd_pub
+        self.latencies_ns: deque[int] = deque(maxlen=SAMPLES_KEPT)
+        self.timing = RateLoop(rate_hz)
 
-    def downlink_loss(self) -> float:
-        """Fraction of poses missing in the loss window (NaN before it fills)."""
-        hi = self.newest_seq - round(LOSS_LAG_S * self.rate)
-        lo = hi - round(LOSS_WINDOW_S * self.rate) + 1
-        if lo < self.first_seq or hi - lo + 1 > SEQ_RING:
-            return math.nan
-        got = np.count_nonzero((self.seq_ring >= lo) & (self.seq_ring <= hi))
-        return 1.0 - got / (hi - lo + 1)
+    def tick(self, loop: OperatorLoop, now_ns: int) -> TickOutput:
+        """Hand what arrived to one tick of ``loop``; send and draw what it returns."""
+        inbox, views = self.inbox, self.views
+        arrived = inbox.drain()
+        inputs = TickInput(
+            poses=arrived,
+            truth=inbox.take_truth(),
+            frame=inbox.take_frame(),
+            predicted_view=views.poll() if views is not None else None,
+            presence=self.presence.take_changes(),
+        )
+        out = loop.tick(inputs, now_ns)
+        self._fused(arrived)
+        self.send([out.command])
+        self.draw(out)
+        return out
+
+    def fuse(self, loop: OperatorLoop) -> None:
+        """Hand the poses that arrived to ``loop`` to fuse now."""
+        arrived = self.inbox.drain()
+        loop.on_poses(arrived)
+        self._fused(arrived)
+
+    def _fused(self, arrived: Sequence[Arrival]) -> None:
+        done = time.time_ns()
+        self.latencies_ns.extend(done - a.arrived_ns for a in arrived)
+
+    def send(self, commands: Sequence[CmdVel]) -> None:
+        """Publish ``commands``."""
+        for c in commands:
+            self._cmd_pub.put(encode_cmd_vel(c))
+
+    def draw(self, out: TickOutput) -> None:
+        """Log what a tick draws; at most one image or one piece of a frame a tick."""
+        display, t_s = self.display, out.t_s
+        for e in out.events:
+            display.event(t_s, e.text, e.level)
+        if (f := out.frame) is not None:
+            display.frame(t_s, f.poses, f.cov_xy, f.people_xy)
+            for entity, value in f.scalars:
+                display.scalar(entity, t_s, value)
+            display.status(t_s, f.status)
+        if (im := out.image) is not None:
+            display.image(im.entity, t_s, im.rgb, im.width, im.height)
+        else:
+            display.pump()
+        if (r := out.view_request) is not None and self.views is not None:
+            self.views.request(r.step, r.asekf, r.truth, r.delayed)
+
+
+def _sender() -> str:
+    """A sender id of this process that a restarted operator does not share."""
+    return f"operator-{os.getpid()}-{secrets.token_hex(4)}"
 
 
 def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult | None:
     """The operator's run; ``None`` if the robot never answered."""
     keys = Keys(cfg.zenoh.namespace, cfg.zenoh.robot_id)
     op = cfg.operator
-    dt = op.dt_s
-    rate = op.rate_hz
     bad = BadMessages(log)
     inbox = Inbox(bad)
     presence = RobotPresence()
-    sender = f"operator-{os.getpid()}-{secrets.token_hex(4)}"
     session = open_session(cfg.zenoh, "operator")
     source: CommandSource | None = None
     views: Views | None = None
@@ -350,45 +311,21 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             session.declare_subscriber(keys.inp(OPERATOR, "pose"), inbox.on_pose),
             session.declare_subscriber(keys.truth, inbox.on_truth),
             session.declare_subscriber(keys.inp(OPERATOR, "camera"), inbox.on_camera),
+            session.liveliness().declare_subscriber(
+                keys.remote_alive, presence.on_token, history=True
+            ),
         ]
-        token_sub = session.liveliness().declare_subscriber(
-            keys.remote_alive, presence.on_token, history=True
-        )
         cmd_pub = session.declare_publisher(
             keys.out(OPERATOR, "cmd_vel"),
             congestion_control=zenoh.CongestionControl.BLOCK,
             priority=zenoh.Priority.REAL_TIME,
             express=True,
         )
-        seq = 0
-        commands: list[tuple[float, float]] = []  # by seq
-
-        def send(linear: float, angular: float) -> tuple[int, int]:
-            nonlocal seq
-            stamp = time.time_ns()
-            cmd_pub.put(encode_cmd_vel(CmdVel(seq, stamp, linear, angular, sender)))
-            seq += 1
-            return seq - 1, stamp
-
-        log.info("waiting for the robot's pose on %s", keys.inp(OPERATOR, "pose"))
-        deadline = time.monotonic() + op.wait_for_robot_s
-        while not inbox.first_pose.wait(0.05):
-            if stop.is_set() or time.monotonic() > deadline:
-                print(
-                    f"tp-operator: no pose from the robot on {keys.inp(OPERATOR, 'pose')} "
-                    f"within {op.wait_for_robot_s:.0f} s",
-                    flush=True,
-                )
-                return None
-        first = inbox.drain()[-1][0]
-        x0 = np.array([first.x, first.y, first.yaw])
-        estimators = make_estimators(
-            cfg.estimator, x0, dt, cfg.channel.downlink.delay.build().cdf, jitter_s=LOOP_JITTER_S
-        )
-        track_names = tuple(estimators)
-        timeline = CommandTimeline(cfg.robot, dt, cfg.channel.uplink.delay.build())
-        source = make_source(op, cfg.robot, dt)
-        people = [ScriptedPath(p.path_m, p.speed_mps, loop=p.loop) for p in cfg.remote.room.people]
+        first = _first_pose(inbox, stop, keys.inp(OPERATOR, "pose"), op.wait_for_robot_s)
+        if first is None:
+            return None
+        source = make_source(op, cfg.robot, op.dt_s)
+        loop = OperatorLoop(cfg, source, first, _sender())
         if op.view_rate_hz > 0:
             views = Views(cfg)
         run_dir = _new_run_dir(Path(op.out_dir))
@@ -397,190 +334,20 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             print(f"tp-operator: web viewer at {display.viewer_url}", flush=True)
         if views is not None and not views.wait_started(VIEWS_START_TIMEOUT_S):
             log.warning("views: the renderer is not up; no predicted view until it is")
-        display_every = max(1, round(rate / op.display_rate_hz))
-        view_every = max(1, round(rate / op.view_rate_hz)) if op.view_rate_hz > 0 else 0
-        error_every = (
-            max(1, round(rate / op.view_error_rate_hz)) if op.view_error_rate_hz > 0 else 0
-        )
-        rec = Recorder(track_names, 1 << 15)
-        link = _Link(rate)
-        link.newest_stamp = first.stamp_ns
-        link.first_seq = first.seq + 1
-        newest_pose = x0
-        newest_step = first.step
-        landings: list[tuple[int, float, float]] = []
-        latencies_ns: deque[int] = deque(maxlen=SAMPLES_KEPT)
-        asekf = estimators.get("asekf")
-        ctl = asekf if asekf is not None else next(iter(estimators.values()))
-        nis_est = ctl
-        log.info("driving with the %s source", source.name)
-        settle_ticks = round(op.settle_s * rate)
-        done_at: int | None = None
-        state_ns = time.time_ns()
-
-        def fuse(now_ns: int) -> None:
-            """Fuse every pose that has arrived, with its lag at ``now_ns``."""
-            arrived = inbox.drain()
-            if not arrived:
-                return
-            zs = np.array([(p.x, p.y, p.yaw) for p, _ in arrived])
-            lags = [max(0, round((now_ns - p.stamp_ns) * 1e-9 * rate)) for p, _ in arrived]
-            seqs = [p.seq for p, _ in arrived]
-            for est in estimators.values():
-                est.update_batch(zs, lags, seqs)
-            done = time.perf_counter_ns()
-            for p, at in arrived:
-                latencies_ns.append(done - at)
-                d = (now_ns - p.stamp_ns) * 1e-9
-                link.downlink_s.append(d)
-                link.lag_sum += d
-                link.lag_n += 1
-                up = timeline.echo(p.cmd_seq, p.stamp_ns)
-                if up is not None:
-                    link.uplink_s.append(up)
-                remember(p)
-
-        def remember(p: Pose) -> None:
-            """Count a received pose (for the loss) and keep the newest by stamp."""
-            nonlocal newest_pose, newest_step
-            link.seq_ring[p.seq % SEQ_RING] = p.seq
-            link.newest_seq = max(link.newest_seq, p.seq)
-            if p.stamp_ns > link.newest_stamp:
-                link.newest_stamp = p.stamp_ns
-                newest_pose = np.array([p.x, p.y, p.yaw])
-                newest_step = p.step
-
+        station = _Station(run_dir, inbox, presence, cmd_pub, display, views, bad, op.rate_hz)
         # Poses that arrived while the run was set up are older than its start:
         # counted as received, not fused.
-        for p, _ in inbox.drain():
-            remember(p)
-        loop = RateLoop(rate)
-        t0, t0_ns = time.monotonic(), time.time_ns()
-        tick = 0
-        while not stop.is_set():
-            now_ns = time.time_ns()
-            t_s = tick * dt
-            # -- presence and feedback -------------------------------------------------
-            for alive in presence.take_changes():
-                if alive and link.robot_gone:
-                    link.robot_gone = False
-                    log.info("the robot is back: commanding again")
-                    display.event(t_s, "robot back: commanding again", "INFO")
-                elif not alive and not link.robot_gone:
-                    link.robot_gone = True
-                    link.robot_losses += 1
-                    log.warning("the robot is gone (liveliness lost): sending zero commands")
-                    display.event(t_s, "robot gone (liveliness lost): commands stopped")
-            age = inbox.feedback_age_s()
-            if age > op.feedback_timeout_s and not link.feedback_lost:
-                link.feedback_lost = True
-                link.feedback_losses += 1
-                log.warning("feedback lost: no pose for %.0f ms; predicting", age * 1e3)
-                display.event(t_s, f"feedback lost: no pose for {age * 1e3:.0f} ms")
-            elif age <= op.feedback_timeout_s and link.feedback_lost:
-                link.feedback_lost = False
-                log.info("feedback back")
-                display.event(t_s, "feedback back", "INFO")
-            # -- command ---------------------------------------------------------------
-            commanding = not link.robot_gone and not source.done
-            # Only a closed-loop source steers on a pose (the one its command lands at).
-            control_pose = (
-                timeline.landing(ctl.x) if commanding and source.name == "waypoints" else x0
-            )
-            v, w = source.next(control_pose) if commanding else (0.0, 0.0)
-            cmd_seq, stamp = send(v, w)
-            commands.append((v, w))
-            timeline.sent(tick, cmd_seq, stamp, (v, w))
-            u = timeline.applied(tick)
-            for est in estimators.values():
-                est.predict(u, dt)
-            state_ns = now_ns
-            fuse(state_ns)
-            rec.add(now_ns, u, {n: e.x for n, e in estimators.items()})
-            # -- display ---------------------------------------------------------------
-            if tick % display_every == 0:
-                poses = {n: e.x for n, e in estimators.items()}
-                poses.setdefault("measured", newest_pose)  # drawn even when not compared
-                truth = inbox.latest_truth()
-                if truth is not None:
-                    poses["truth"] = truth
-                    for n in track_names:
-                        e = float(np.hypot(*(poses[n][:2] - truth[:2]))) * 1e3
-                        display.scalar(f"errors/{n}", t_s, e)
-                if asekf is not None:
-                    landing = timeline.landing(asekf.x)
-                    poses["landing"] = landing
-                    landings.append((cmd_seq, float(landing[0]), float(landing[1])))
-                sim_now = newest_step * cfg.remote.dt_s + (now_ns - link.newest_stamp) * 1e-9
-                people_xy = np.array([pp.at(sim_now) for pp in people]) if people else None
-                cov = asekf.P[:2, :2] if asekf is not None else None
-                display.frame(t_s, poses, cov, people_xy)
-                display.scalar("delays/feedback_age", t_s, (now_ns - link.newest_stamp) * 1e-6)
-                if link.lag_n:
-                    display.scalar("delays/downlink", t_s, link.lag_sum / link.lag_n * 1e3)
-                    link.lag_sum, link.lag_n = 0.0, 0
-                display.scalar("delays/uplink", t_s, timeline.last_delay_s * 1e3)
-                display.scalar("loss/downlink", t_s, link.downlink_loss() * 100.0)
-                display.scalar("nis/asekf", t_s, nis_est.stats.last_nis)
-                display.status(t_s, _status_text(link, presence.alive, age, op.feedback_timeout_s,
-                                                 timeline.delay_s, source.name))  # fmt: skip
-            # At most one image or one piece of the display frame per tick.
-            frame = inbox.take_frame()
-            predicted = views.poll() if views is not None else None
-            if frame is not None:
-                display.image("camera/delayed", t_s, frame.data, frame.width, frame.height)
-            elif predicted is not None and views is not None:
-                display.image("camera/predicted", t_s, predicted, views.width, views.height)
-            else:
-                display.pump()
-            if views is not None and view_every and tick % view_every == 0 and asekf is not None:
-                truth = inbox.latest_truth() if error_every else None
-                triple = truth is not None and tick % error_every < view_every
-                views.request(
-                    tick, asekf.x, truth if triple else None, newest_pose if triple else None
-                )
-            tick += 1
-            if source.done and done_at is None:
-                done_at = tick
-                log.info("the %s source is done; settling for %.1f s", source.name, op.settle_s)
-            if done_at is not None and tick >= done_at + settle_ticks:
-                break
-            # -- wait for the next tick, fusing poses as they arrive ---------------------
-            # Ticks are on absolute deadlines from the start, on the wall clock the
-            # measurement lags come from.
-            deadline = t0 + tick * dt
-            while (remaining := deadline - time.monotonic()) > 0:
-                if inbox.wake.wait(remaining):
-                    inbox.wake.clear()
-                    fuse(state_ns)
-            loop.record()
-            # Ticks the loop could not keep up with (a stalled machine) are predicted
-            # with the command the robot keeps applying (the last one sent), not
-            # dropped; a scripted source moves on through them as time does.
-            behind = int((time.monotonic() - t0) / dt) - tick
-            if behind > 0:
-                for _ in range(behind):
-                    if commanding and not source.done:
-                        source.next(control_pose)
-                    timeline.sent(tick, -1, 0, (v, w))
-                    u = timeline.applied(tick)
-                    for est in estimators.values():
-                        est.predict(u, dt)
-                    rec.add(t0_ns + round(tick * dt * 1e9), u,
-                            {n: e.x for n, e in estimators.items()})  # fmt: skip
-                    tick += 1
-                loop.skip(behind)
-        for _ in range(3):
-            send(0.0, 0.0)
+        loop.note_poses(inbox.drain())
+        log.info("driving with the %s source", source.name)
+        _run(loop, station, stop)
+        station.send(loop.halt(time.time_ns()))
         for sub in subs:
             sub.undeclare()
-        token_sub.undeclare()
-        display.close(tick * dt)
-        log.info("loop: %s; %d ticks caught up", loop.summary(), loop.skipped)
+        display.close(loop.ticks * loop.dt_s)
+        log.info("loop: %s; %d ticks caught up", station.timing.summary(), station.timing.skipped)
         if stop.is_set():
-            log.info("stopped by %s after %d ticks", stop.signal_name or "request", tick)
-        return _finish(cfg, run_dir, display, inbox, rec, estimators, track_names, loop, bad,
-                       link, landings, latencies_ns, views, timeline, commands)  # fmt: skip
+            log.info("stopped by %s after %d ticks", stop.signal_name or "request", loop.ticks)
+        return _finish(loop, station)
     finally:
         if source is not None:
             source.close()
@@ -589,126 +356,77 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         session.close()
 
 
-def _status_text(
-    link: _Link, alive: bool, age_s: float, timeout_s: float, uplink_s: float, source: str
-) -> str:
-    """The link status panel (markdown)."""
-    robot = (
-        "**robot: alive**" if alive and not link.robot_gone else "**ROBOT GONE: commands stopped**"
-    )
-    if link.feedback_lost or age_s > timeout_s:
-        feedback = f"**FEEDBACK LOST**: no pose for {age_s * 1e3:.0f} ms; predicting"
-    else:
-        feedback = f"feedback: newest pose arrived {age_s * 1e3:.0f} ms ago"
-    return (
-        f"{robot} · {feedback}  \n"
-        f"uplink delay in use {uplink_s * 1e3:.0f} ms · command source: {source}"
-    )
+def _first_pose(inbox: Inbox, stop: StopFlag, key: str, wait_s: float) -> Arrival | None:
+    """The newest pose once the robot has been heard from; ``None`` if it was not
+    within ``wait_s`` (s), or the run was stopped."""
+    log.info("waiting for the robot's pose on %s", key)
+    deadline = time.monotonic() + wait_s
+    while not inbox.first_pose.wait(0.05):
+        if stop.is_set() or time.monotonic() > deadline:
+            print(f"tp-operator: no pose from the robot on {key} within {wait_s:.0f} s", flush=True)
+            return None
+    return inbox.drain()[-1]
 
 
-def _finish(
-    cfg: RunConfig,
-    run_dir: Path,
-    display: Display,
-    inbox: Inbox,
-    rec: Recorder,
-    estimators: dict[str, Estimator],
-    track_names: tuple[str, ...],
-    loop: RateLoop,
-    bad: BadMessages,
-    link: _Link,
-    landings: list[tuple[int, float, float]],
-    latencies_ns: deque[int],
-    views: Views | None,
-    timeline: CommandTimeline,
-    commands: list[tuple[float, float]],
-) -> RunResult:
+def _run(loop: OperatorLoop, station: _Station, stop: StopFlag) -> None:
+    """Tick ``loop`` until it is finished or ``stop`` is set."""
+    dt = loop.dt_s
+    timing, wake = station.timing, station.inbox.wake
+    t0, t0_ns = time.monotonic(), time.time_ns()
+    while not stop.is_set():
+        if station.tick(loop, time.time_ns()).finished:
+            break
+        # Ticks are on absolute deadlines from the start, on the wall clock the
+        # measurement lags come from; poses are fused as they arrive meanwhile.
+        deadline = t0 + loop.ticks * dt
+        while (remaining := deadline - time.monotonic()) > 0:
+            if wake.wait(remaining):
+                wake.clear()
+                station.fuse(loop)
+        timing.record()
+        behind = int((time.monotonic() - t0) / dt) - loop.ticks
+        if behind > 0:
+            first = loop.ticks
+            loop.catch_up([t0_ns + round(k * dt * 1e9) for k in range(first, first + behind)])
+            timing.skip(behind)
+
+
+def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
     """Errors against truth, the trajectory CSV and metrics.json of a run."""
-    dt = cfg.operator.dt_s
-    n = rec.n
-    truth_t, truth, truth_cmd = inbox.truth_arrays()
-    metrics: dict[str, dict[str, float]] = {}
-    landing_rmse = math.nan
-    if len(truth_t) >= 2 and n > 0:
-        ref = interpolate_truth(rec.tick_ns[:n], truth_t, truth)
-        metrics = {name: pose_errors(rec.tracks[name][:n], ref) for name in track_names}
-        landing_rmse = _landing_rmse(landings, truth, truth_cmd)
-        # The run as a trajectory CSV (truth at each tick, the command the robot
-        # applied in it), to replay offline through the same models and estimators.
-        ok = np.all(np.isfinite(ref), axis=1)
-        if ok.sum() >= 2:
-            first_ok, last_ok = int(np.argmax(ok)), len(ok) - int(np.argmax(ok[::-1]))
-            seg = slice(first_ok, last_ok)
-            if np.all(ok[seg]):
-                applied = _applied_from_truth(cfg, rec, truth_t, truth_cmd, commands)
-                traj = Trajectory(ref[seg], applied[seg][:-1], dt)
-                write_trajectory(run_dir / "trajectory.csv", traj, first_ok * dt)
-    p50, p99 = loop.percentiles_ms()
+    cfg, link, timing = loop.cfg, loop.link, station.timing
+    ev = evaluate(loop)
+    if ev.trajectory is not None:
+        write_trajectory(station.run_dir / "trajectory.csv", ev.trajectory, ev.trajectory_t0_s)
+    p50, p99 = timing.percentiles_ms()
+    views = station.views
     summary: dict[str, object] = {
-        "metrics": metrics,
-        "landing_rmse_mm": landing_rmse,
+        "metrics": ev.metrics,
+        "landing_rmse_mm": ev.landing_rmse_mm,
         "view_error": views.summary() if views is not None else {},
-        "pose_to_estimate_latency_ms": _percentiles(latencies_ns, 1e-6),
+        "pose_to_estimate_latency_ms": percentiles(station.latencies_ns, 1e-6),
         "delays_ms": {
-            "uplink": _percentiles(link.uplink_s, 1e3),
-            "downlink": _percentiles(link.downlink_s, 1e3),
-            "uplink_in_use": timeline.delay_s * 1e3,
+            "uplink": percentiles(link.uplink_s, 1e3),
+            "downlink": percentiles(link.downlink_s, 1e3),
+            "uplink_in_use": loop.timeline.delay_s * 1e3,
         },
-        "ticks": n,
+        "ticks": loop.recorder.n,
         "rate_hz": cfg.operator.rate_hz,
         "source": cfg.operator.source,
         "loop": {
-            "deadline_misses": loop.deadline_misses,
+            "deadline_misses": timing.deadline_misses,
             "period_error_p50_ms": p50,
             "period_error_p99_ms": p99,
-            "longest_period_ms": loop.max_period_s * 1e3,
-            "ticks_caught_up": loop.skipped,
+            "longest_period_ms": timing.max_period_s * 1e3,
+            "ticks_caught_up": timing.skipped,
         },
         "faults": {
             "feedback_losses": link.feedback_losses,
             "robot_losses": link.robot_losses,
         },
-        "received": dict(inbox.received),
-        "dropped_messages": bad.summary(),
-        "estimator_stats": {k: e.stats.as_dict() for k, e in estimators.items()},
+        "received": dict(station.inbox.received),
+        "dropped_messages": station.bad.summary(),
+        "estimator_stats": {k: e.stats.as_dict() for k, e in loop.estimators.items()},
     }
-    metrics_path = run_dir / "metrics.json"
+    metrics_path = station.run_dir / "metrics.json"
     _write_atomic(metrics_path, json.dumps(summary, indent=2))
-    return RunResult(run_dir, display.rrd_path, metrics_path, metrics, summary)
-
-
-def _landing_rmse(
-    landings: list[tuple[int, float, float]], truth: np.ndarray, truth_cmd: np.ndarray
-) -> float:
-    """RMSE (mm) of each predicted landing pose against where the robot was when
-    it first applied that command (or a newer one): the truth just before."""
-    if not landings or len(truth_cmd) < 2:
-        return math.nan
-    applied = np.maximum.accumulate(truth_cmd)
-    errs = []
-    for s, x, y in landings:
-        i = int(np.searchsorted(applied, s, side="left"))
-        if 1 <= i < len(applied):
-            errs.append(math.hypot(truth[i - 1, 0] - x, truth[i - 1, 1] - y))
-    return float(np.sqrt(np.mean(np.square(errs))) * 1e3) if errs else math.nan
-
-
-def _applied_from_truth(
-    cfg: RunConfig,
-    rec: Recorder,
-    truth_t: np.ndarray,
-    truth_cmd: np.ndarray,
-    commands: list[tuple[float, float]],
-) -> np.ndarray:
-    """The commands the robot applied in each tick: the command the truth's
-    ``cmd_seq`` names at that time, through the driver's limits."""
-    n = rec.n
-    idx = np.clip(np.searchsorted(truth_t, rec.tick_ns[:n], side="right") - 1, 0, None)
-    limiter = DriveLimiter(cfg.robot)
-    out = np.zeros((n, 2))
-    dt = cfg.operator.dt_s
-    for i in range(n):
-        s = int(truth_cmd[idx[i]])
-        target = commands[s] if 0 <= s < len(commands) else (0.0, 0.0)
-        out[i] = limiter.step(*target, dt)
-    return out
+    return RunResult(station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary)
