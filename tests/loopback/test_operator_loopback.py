@@ -1,5 +1,4 @@
-"""The operator site: command sources, round-trip compensation, the predictive
-display and its recording, and the fault behaviours, with the real processes."""
+"""The operator's display serves rerun's web viewer on a free loopback port."""
 
 from __future__ import annotations
 

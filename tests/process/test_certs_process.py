@@ -1,9 +1,6 @@
-"""``tp-certs``: it writes only into OUTDIR, and ``add`` issues from an unchanged CA.
-
-The CLI runs as the installed console script where exit status and stderr
-matter; the rest calls `tp_common.certs.main` in-process, which is the same code
-and much faster. ``test_security.py`` covers what the full run writes.
-"""
+"""``tp-certs`` as the installed console script: a symlink planted in OUTDIR is
+refused, ``add`` issues from an unchanged CA, and an added identity connects to
+a running router over mutual TLS."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
-"""The channel: delay models match their parameters, impairments their rates, the
-real process releases at the configured delays and refuses bad reconfigurations,
-and one process serves many robots, each with its own keys, models and counters."""
+"""The real ``tp-channel``: it releases at the configured delays, reconfigures and
+refuses bad requests over ``channel/config``, and serves many robots, each with
+its own keys, models and counters."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""The run configuration: defaults, merging, units, and one-line errors with exit 2."""
+"""The configuration from the console scripts: the default loads from any
+directory, and a bad config exits 2 with one line."""
 
 from __future__ import annotations
 

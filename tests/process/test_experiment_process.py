@@ -1,4 +1,5 @@
-"""tp-experiment: parsing, trajectory files, deterministic offline results, atomic outputs."""
+"""``tp-experiment`` as a console script: deterministic offline results, earlier
+results never overwritten unless asked, sweeps, bad files exit 2, live mode."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
-"""The operator site: command sources, round-trip compensation, the predictive
-display and its recording, and the fault behaviours, with the real processes."""
+"""The real ``tp-operator`` with the real robot and channel: the predictive display
+and its recording over a 0.1 s round trip, the fault behaviours, and keyboard
+teleoperation in a terminal."""
 
 from __future__ import annotations
 

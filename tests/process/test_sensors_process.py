@@ -1,5 +1,5 @@
-"""The remote site's sensors: odometry, the head camera, their wire messages, and the
-real ``tp-remote`` process publishing them."""
+"""The sensors from real processes: the camera worker publishes over Zenoh, and
+``tp-remote`` publishes odometry, camera frames and collisions (or no camera)."""
 
 from __future__ import annotations
 

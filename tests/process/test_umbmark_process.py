@@ -1,8 +1,5 @@
-"""UMBMark: the error model, its inversion, and the errors recovered from the real sim.
-
-"Within 10 %" is of the error itself: ``|E_est - E_true| <= 0.1 |E_true - 1|`` for
-both E_d and E_b (:func:`remote_site.umbmark.relative_error`).
-"""
+"""``tp-umbmark`` as a console script: it prints the estimate and refuses a bad
+config with one line and exit status 2."""
 
 from __future__ import annotations
 

@@ -1,9 +1,5 @@
-"""``tp-certs``: it writes only into OUTDIR, and ``add`` issues from an unchanged CA.
-
-The CLI runs as the installed console script where exit status and stderr
-matter; the rest calls `tp_common.certs.main` in-process, which is the same code
-and much faster. ``test_security.py`` covers what the full run writes.
-"""
+"""``tp-certs`` in-process (the same code as the console script, much faster): it
+writes only into OUTDIR, all or nothing, and ``add`` issues from an unchanged CA."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
-"""The channel: delay models match their parameters, impairments their rates, the
-real process releases at the configured delays and refuses bad reconfigurations,
-and one process serves many robots, each with its own keys, models and counters."""
+"""The channel's models on their own: delay models match their parameters, loss
+models their rates, the impairer is seeded, FIFO and reordering, the bandwidth
+cap, per-robot random streams and the ``--robots`` flag."""
 
 from __future__ import annotations
 

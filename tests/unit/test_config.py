@@ -1,4 +1,5 @@
-"""The run configuration: defaults, merging, units, and one-line errors with exit 2."""
+"""The run configuration: defaults, merging, units, and one-line errors naming the
+key and the value."""
 
 from __future__ import annotations
 

@@ -1,12 +1,5 @@
-"""The channel's control plane cannot starve its data plane: a flood of
-``channel/config`` requests at 1,000/s for 5 s, while poses flow down at 500 Hz
-and commands up at 50 Hz through the real tp-channel and tp-remote, costs no
-pose rate, opens no feedback gap and trips no watchdog; the flood is refused
-with clear error replies and the channel still applies a real change.
-
-Every process is a client of one tp-router, as in the secure deployment: the
-channel's queries and its data then share one link, the case where a slow
-query handler held up the data behind it."""
+"""The control plane's rate limits on their own: the token bucket, the keyed buckets
+that bound a requester who invents ids, and the log throttle."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""tp-experiment: parsing, trajectory files, deterministic offline results, atomic outputs."""
+"""tp-experiment's files on their own: trajectory CSVs round-trip, bad ones name the
+row and column, and an interrupted run leaves nothing half written."""
 
 from __future__ import annotations
 

@@ -1,23 +1,6 @@
-"""Fuzzing every subscriber of every process while valid traffic flows.
-
-Each process under test is the real console script on loopback. Its subscribers
-(and the channel's configuration queryable) are fed at least :data:`N_BAD`
-malformed payloads each, from a seeded generator of our own (:class:`BadPayloads`:
-random bytes, truncated msgpack, wrong types, NaN and infinities, huge arrays,
-another ``ver``, missing fields, trailing bytes, deep nesting, mutated valid
-messages), while valid messages flow on the same keys. Each test checks that
-the process does not die, that every bad message is counted (the process's own
-counters equal what was sent, exactly) and that no valid message is lost.
-
-Commands and poses are fuzzed through the channel (``operator/out/...`` and
-``remote/out/...``): the channel forwards opaque payloads, malformed ones
-included, as a network does, so the same run shows that it forwards them all.
-The ground truth never passes through the channel and is fuzzed directly.
-
-The payload generator is checked without the network first: every payload it
-calls bad is refused by the wire decoders with a :class:`WireError` (never
-another exception), or, for decodable commands, by the command gate.
-"""
+"""The fuzz generators on their own: every payload they make is refused by the
+decoders or the command gate (so the process tests in ``test_fuzz_process.py``
+feed the real processes nothing valid by accident)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""The operator site: command sources, round-trip compensation, the predictive
-display and its recording, and the fault behaviours, with the real processes."""
+"""The operator's parts on their own: the command timeline of the round-trip
+compensation, the waypoint and keyboard sources."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
-"""The remote site's sensors: odometry, the head camera, their wire messages, and the
-real ``tp-remote`` process publishing them."""
+"""The remote site's sensors on their own: odometry and its systematic errors,
+pose noise, sensor schedules, the head camera's renderer, and the sensors' wire
+messages."""
 
 from __future__ import annotations
 
