@@ -530,9 +530,7 @@ class Channel:
                         every.out_prefix(src) + "**", self._any_robot_handler(name, src)
                     )
                 )
-            self._decls.append(
-                session.declare_queryable(every.channel_config, self._on_query)
-            )
+            self._decls.append(session.declare_queryable(every.channel_config, self._on_query))
             return
         for robot_id in robots:
             rc = self._add(robot_id)
