@@ -152,13 +152,18 @@ class Outbox:
 
 
 def make_sim(robot: RobotConfig, remote: RemoteConfig) -> RobotSim:
-    """The robot's simulation as ``[remote]`` describes it: its step, errors and room."""
+    """The robot's simulation as ``[remote]`` describes it: its step, errors, plant
+    and room. The plant's disturbance draws from the third stream of the seed
+    (the loop's pose noise and slip are the first two)."""
+    plant_seed = np.random.SeedSequence(remote.seed).spawn(3)[2]
     return RobotSim(
         robot,
         remote.dt_s,
         wheel_diameter_ratio=remote.wheel_diameter_ratio,
         wheelbase_scale=remote.wheelbase_scale,
         room=remote.room,
+        plant=remote.plant_config,
+        rng=np.random.default_rng(plant_seed),
     )
 
 

@@ -4,8 +4,10 @@ Each :class:`RobotSim` owns its own pybullet ``DIRECT`` client and passes its id
 every call, so several simulations can live in one process without sharing a world.
 The robot is driven like a real differential-drive base: a body command
 ``(v, w)`` is turned into wheel speeds with the *nominal* kinematics of the
-configuration, and the simulated robot, whose wheels and track may differ from
-nominal, does whatever physics makes of those wheel speeds.
+configuration, the wheels respond as the plant says (their speed loops' lag and
+saturation, a disturbance: :class:`~tp_common.model.plant.WheelDrive`), and the
+simulated robot, whose wheels and track differ from nominal, does whatever
+physics makes of those wheel speeds.
 
 Given a room (:class:`~tp_common.model.room.World`), the simulation also moves its
 people with simulation time and reports what the robot touches.
@@ -17,10 +19,12 @@ import math
 import os
 import tempfile
 
+import numpy as np
 import pybullet as p
 import pybullet_data
 
-from tp_common.config import RobotConfig, RoomConfig
+from tp_common.config import PlantConfig, RobotConfig, RoomConfig
+from tp_common.model.plant import INSTANT, WheelDrive
 from tp_common.model.robot import (
     CAMERA_LINK,
     FRONT_CASTER_LINK,
@@ -61,6 +65,11 @@ class RobotSim:
         E_b = actual / nominal track width of the simulated robot (1 = nominal).
     room : RoomConfig, optional
         Walls, boxes and people around the robot; ``None``: an empty floor.
+    plant : PlantConfig, optional
+        How the wheels respond, the tyres' scale error and the disturbance;
+        ``None``: wheels that do at once what they are asked, nominal tyres.
+    rng : numpy.random.Generator, optional
+        The plant's disturbance's generator (needed when it has a disturbance).
     """
 
     def __init__(
@@ -71,18 +80,28 @@ class RobotSim:
         wheel_diameter_ratio: float = 1.0,
         wheelbase_scale: float = 1.0,
         room: RoomConfig | None = None,
+        plant: PlantConfig | None = None,
+        rng: np.random.Generator | None = None,
     ) -> None:
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise ValueError(f"dt_s must be finite and > 0, got {dt_s}")
+        plant = INSTANT if plant is None else plant
+        # The command gate has already applied the driver's limits.
+        self._drive = WheelDrive(
+            robot, plant, dt_s, rng if rng is not None else np.random.default_rng(0), limit=False
+        )
         urdf = robot_urdf(
             robot, wheel_diameter_ratio=wheel_diameter_ratio, wheelbase_scale=wheelbase_scale
         )
+        # Smaller tyres in the URDF would leave the robot on its casters; the
+        # model's wheels keep the nominal mean radius, and a wheel turns faster by
+        # the scale instead: the ground moves as under the smaller tyre, and the
+        # encoder reads the motor's speed (wheel_speeds), as on the real robot.
+        self._radius_scale = plant.wheel_radius_scale
         self._robot = robot
         self._dt_s = dt_s
         self._rest_z_m = robot.wheel_radius_m
         self._rest_pitch_rad = rest_pitch_rad(robot)
-        self._half_track_m = robot.track_width_m / 2.0
-        self._inv_radius = 1.0 / robot.wheel_radius_m
         self._steps = 0
         self._world: World | None = None
         self._people_every = max(1, round(PEOPLE_PERIOD_S / dt_s))
@@ -198,11 +217,13 @@ class RobotSim:
         angular_radps : float
             Yaw rate command (rad/s, counter-clockwise positive), already limited.
         """
-        # Nominal inverse kinematics: the drive does not know the actual geometry.
-        turn = angular_radps * self._half_track_m
+        self._drive_wheels(*self._drive.step(linear_mps, angular_radps))
+
+    def _drive_wheels(self, left_radps: float, right_radps: float) -> None:
+        """Turn the wheels at these speeds (rad/s) for one step and advance the world."""
         targets = self._targets
-        targets[0] = (linear_mps - turn) * self._inv_radius
-        targets[1] = (linear_mps + turn) * self._inv_radius
+        targets[0] = left_radps * self._radius_scale
+        targets[1] = right_radps * self._radius_scale
         p.setJointMotorControlArray(
             self._body,
             self._wheels,
@@ -236,9 +257,10 @@ class RobotSim:
         return x, y, yaw
 
     def wheel_speeds(self) -> tuple[float, float]:
-        """Measured wheel joint speeds ``(left, right)`` (rad/s)."""
+        """Measured wheel speeds ``(left, right)`` (rad/s), as the encoders read them."""
         left, right = p.getJointStates(self._body, self._wheels, physicsClientId=self._cid)
-        return left[1], right[1]
+        s = self._radius_scale
+        return left[1] / s, right[1] / s
 
     def camera_pose(self) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
         """World pose of the head camera's frame (x forward along the optical axis, z up).
@@ -288,8 +310,9 @@ class RobotSim:
             body, (x, y, self._rest_z_m), (-sy * sp, cy * sp, sy * cp, cy * cp), physicsClientId=cid
         )
         self._zero_velocities()
+        self._drive.stop()
         for _ in range(max(1, round(SETTLE_S / self._dt_s))):
-            self.step(0.0, 0.0)
+            self._drive_wheels(0.0, 0.0)  # held still: no disturbance while it settles
         # Settling moves the base a fraction of a millimetre; undo that by a planar
         # move that keeps the settled height, tilt and contacts.
         (_, _, z), q = p.getBasePositionAndOrientation(body, physicsClientId=cid)

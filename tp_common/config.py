@@ -195,6 +195,42 @@ class RoomConfig:
         _color(self, "wall_color_rgb")
 
 
+#: The plant profiles ``[remote] plant`` may name (``[remote.plants.<name>]``).
+PLANT_PROFILES = ("beam", "ideal")
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """How the robot really moves (``tp_common.model.plant``): its wheels' speed
+    response, a calibration error of its mean wheel radius and a correlated
+    disturbance of its motion. UMBMark's two systematic errors are
+    ``[remote] wheel_diameter_ratio`` and ``wheelbase_scale``."""
+
+    #: First-order time constant of each wheel's speed loop (s); 0: instant.
+    wheel_lag_s: float
+    #: Fastest a wheel turns (rad/s): the motors saturate there.
+    max_wheel_speed_radps: float
+    #: Mean actual / nominal wheel radius: the linear scale error.
+    wheel_radius_scale: float
+    #: Standard deviations of the disturbance of the body's speeds (m/s, rad/s)
+    #: and its correlation time (s): an Ornstein-Uhlenbeck process per axis.
+    disturbance_linear_mps: float
+    disturbance_angular_radps: float
+    disturbance_tau_s: float
+
+    def validate(self) -> None:
+        _non_negative(self, "wheel_lag_s", "disturbance_linear_mps", "disturbance_angular_radps")
+        _positive(self, "max_wheel_speed_radps", "wheel_radius_scale", "disturbance_tau_s")
+
+
+@dataclass(frozen=True)
+class PlantProfiles:
+    """The plant profiles of ``[remote.plants]``."""
+
+    beam: PlantConfig
+    ideal: PlantConfig
+
+
 @dataclass(frozen=True)
 class RemoteConfig:
     """The remote site: simulation rate, the simulated robot's errors, sensors, safety."""
@@ -214,8 +250,13 @@ class RemoteConfig:
     camera_height_px: int
     camera_fov_deg: float
     room: RoomConfig
+    #: Which of ``plants`` the simulated robot is.
+    plant: str
+    plants: PlantProfiles
 
     def validate(self) -> None:
+        if self.plant not in PLANT_PROFILES:
+            raise _FieldError("plant", f"must be one of {', '.join(PLANT_PROFILES)}")
         _positive(self, "rate_hz", "watchdog_timeout_s", "wheel_diameter_ratio", "wheelbase_scale",
                   "camera_width_px", "camera_height_px")  # fmt: skip
         _non_negative(self, "max_command_age_s")
@@ -231,6 +272,11 @@ class RemoteConfig:
     def dt_s(self) -> float:
         """Simulation step (s)."""
         return 1.0 / self.rate_hz
+
+    @property
+    def plant_config(self) -> PlantConfig:
+        """The profile ``plant`` names."""
+        return getattr(self.plants, self.plant)
 
 
 @dataclass(frozen=True)
@@ -708,6 +754,7 @@ __all__ = [
     "LossConfig",
     "OperatorConfig",
     "PersonConfig",
+    "PlantConfig",
     "RasterConfig",
     "RemoteConfig",
     "RobotConfig",

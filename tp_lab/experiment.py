@@ -52,9 +52,11 @@ from tp_common.config import (
     as_table,
     parse_config,
 )
+from tp_common.model.plant import Plant
 from tp_common.trajectory import Trajectory, TrajectoryError, read_trajectory, write_trajectory
 from tp_lab.offline import (
     applied_commands,
+    compensated_commands,
     late_measurements,
     run_estimators,
     simulate_trajectory,
@@ -264,24 +266,34 @@ def run_offline(
     rng = _seed(seed, scenario.name)
     dt = 1.0 / cfg.remote.rate_hz
     uplink = cfg.channel.uplink
-    if recorded is None:
-        sent = raster_path(cfg.operator.raster, cfg.robot, dt).commands
-        applied = applied_commands(sent, dt, uplink.delay.build(), rng, uplink.loss.build())
-        truth = simulate_trajectory(applied, dt, rng, exp.slip_std)
-        # Round-trip compensation by the uplink model: the estimators predict with
-        # each command as the robot will apply it, its median uplink delay later.
-        lag = round(uplink.delay.build().median_s * cfg.remote.rate_hz)
-        predicted = np.vstack([np.zeros((lag, 2)), sent])[: len(sent)]
-        traj = Trajectory(truth.truth, predicted, dt)
-    else:
-        traj = recorded
-        dt = traj.dt_s
     noise = (math.sqrt(cfg.remote.pose_noise_var_m2),) * 2 + (
         math.sqrt(cfg.remote.yaw_noise_var_rad2),
     )
     down = cfg.channel.downlink
     delay = down.delay.build()
-    arrivals = late_measurements(traj, delay, rng, noise, down.loss.build())
+    if recorded is None:
+        sent = raster_path(cfg.operator.raster, cfg.robot, dt).commands
+        plant = Plant(
+            cfg.robot,
+            cfg.remote.plant_config,
+            dt,
+            np.random.default_rng(rng.integers(2**63)),
+            wheel_diameter_ratio=cfg.remote.wheel_diameter_ratio,
+            wheelbase_scale=cfg.remote.wheelbase_scale,
+        )
+        up = uplink.delay.build()
+        applied, applied_seq = applied_commands(sent, dt, up, rng, uplink.loss.build())
+        truth = simulate_trajectory(applied, dt, rng, exp.slip_std, plant=plant)
+        arrivals = late_measurements(truth, delay, rng, noise, down.loss.build())
+        # Round-trip compensation as the live operator does it: the estimators
+        # predict with each command as the robot will apply it, learnt from the
+        # cmd_seq echoes of the measurements as they arrive.
+        predicted = compensated_commands(sent, applied_seq, arrivals, cfg.robot, dt, up)
+        traj = Trajectory(truth.truth, predicted, dt)
+    else:
+        traj = recorded
+        dt = traj.dt_s
+        arrivals = late_measurements(traj, delay, rng, noise, down.loss.build())
     ests = make_estimators(cfg.estimator, traj.truth[0], dt, delay.cdf, exp.estimators)
     tracks = run_estimators(ests, traj, arrivals)
     metrics, errors = {}, {}

@@ -15,8 +15,11 @@ import numpy as np
 
 from estimator import motion
 from estimator.base import Estimator
+from operator_site.roundtrip import CommandTimeline
+from tp_common.config import RobotConfig
 from tp_common.model.delays import DelayModel
 from tp_common.model.loss import LossModel
+from tp_common.model.plant import Plant
 from tp_common.trajectory import Trajectory
 
 
@@ -37,14 +40,24 @@ def simulate_trajectory(
     rng: np.random.Generator,
     slip_std: tuple[float, float, float] = (2e-5, 2e-5, 5e-5),
     x0: np.ndarray | None = None,
+    plant: Plant | None = None,
 ) -> Trajectory:
-    """Roll the motion model through ``commands`` with random slip per tick
-    (standard deviations of x, y (m) and yaw (rad) per tick)."""
+    """The truth when the robot is given ``commands`` (k, 2), one a tick: through
+    ``plant`` (the robot as it really moves: its driver's limits, its wheels,
+    its disturbance), or without one through the motion model itself, with
+    random slip per tick on top (standard deviations of x, y (m) and yaw (rad)).
+    A plant starts at its own pose; ``x0`` is for the motion model."""
     truth = np.zeros((len(commands) + 1, 3))
-    truth[0] = np.zeros(3) if x0 is None else x0
+    truth[0] = (np.zeros(3) if x0 is None else x0) if plant is None else plant.x
     slip = rng.normal(0.0, slip_std, size=(len(commands), 3))
     for i, u in enumerate(commands):
-        truth[i + 1] = motion.step(truth[i], u, dt_s) + slip[i]
+        if plant is None:
+            nxt = motion.step(truth[i], u, dt_s)
+        else:
+            # The slip moves the truth the plant goes on from.
+            plant.x = truth[i]
+            nxt = plant.step(float(u[0]), float(u[1]))
+        truth[i + 1] = nxt + slip[i]
         truth[i + 1, 2] = motion.wrap_angle(float(truth[i + 1, 2]))
     return Trajectory(truth, np.asarray(commands, dtype=float), dt_s)
 
@@ -55,9 +68,10 @@ def applied_commands(
     delay: DelayModel,
     rng: np.random.Generator,
     loss: LossModel | None = None,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """The commands the robot applies, tick by tick, when ``sent`` (k, 2), one a
-    tick, cross an uplink with ``delay`` and ``loss``.
+    tick, cross an uplink with ``delay`` and ``loss``, and the index in ``sent``
+    (its ``seq``) of each (-1 before the first arrival).
 
     As the robot's command gate does, each tick applies the newest command (by
     sequence) that has arrived; an older one arriving late is ignored; before
@@ -73,12 +87,38 @@ def applied_commands(
         if a < k:
             arrivals[a].append(i)
     out = np.zeros_like(np.asarray(sent, dtype=float))
+    seqs = np.full(k, -1, dtype=int)
     newest = -1
     for t in range(k):
         if arrivals[t]:
             newest = max(newest, *arrivals[t])
         if newest >= 0:
             out[t] = sent[newest]
+            seqs[t] = newest
+    return out, seqs
+
+
+def compensated_commands(
+    sent: np.ndarray,
+    applied_seq: np.ndarray,
+    arrivals: list[list[Arrival]],
+    robot: RobotConfig,
+    dt_s: float,
+    uplink: DelayModel,
+) -> np.ndarray:
+    """The commands (k, 2) the estimators predict with: round-trip compensation
+    exactly as the live operator does it (:class:`~operator_site.roundtrip.CommandTimeline`),
+    from the commands ``sent`` and the ``cmd_seq`` echoes the measurements carry
+    (``applied_seq`` at the tick each was taken), heard when they arrive."""
+    timeline = CommandTimeline(robot, dt_s, uplink)
+    dt_ns = dt_s * 1e9
+    out = np.zeros((len(sent), 2))
+    for t in range(len(sent)):
+        for a in arrivals[t] if t < len(arrivals) else ():
+            if a.taken_tick < len(applied_seq) and applied_seq[a.taken_tick] >= 0:
+                timeline.echo(int(applied_seq[a.taken_tick]), round(a.taken_tick * dt_ns))
+        timeline.sent(t, t, round(t * dt_ns), (float(sent[t, 0]), float(sent[t, 1])))
+        out[t] = timeline.applied(t)
     return out
 
 

@@ -84,7 +84,11 @@ class WheelGeometry:
 
 
 def actual_geometry(
-    robot: RobotConfig, *, wheel_diameter_ratio: float = 1.0, wheelbase_scale: float = 1.0
+    robot: RobotConfig,
+    *,
+    wheel_diameter_ratio: float = 1.0,
+    wheelbase_scale: float = 1.0,
+    wheel_radius_scale: float = 1.0,
 ) -> WheelGeometry:
     """The drive geometry of a robot with UMBMark-style systematic errors.
 
@@ -97,6 +101,9 @@ def actual_geometry(
         nominal, as in UMBMark.
     wheelbase_scale : float
         E_b = actual / nominal track width (dimensionless, > 0).
+    wheel_radius_scale : float
+        Mean actual / nominal wheel radius (dimensionless, > 0): a linear scale
+        error on top of UMBMark's two.
 
     Returns
     -------
@@ -107,7 +114,9 @@ def actual_geometry(
         raise ValueError(f"wheel_diameter_ratio must be finite and > 0, got {wheel_diameter_ratio}")
     if not (wheelbase_scale > 0 and math.isfinite(wheelbase_scale)):
         raise ValueError(f"wheelbase_scale must be finite and > 0, got {wheelbase_scale}")
-    r = robot.wheel_radius_m
+    if not (wheel_radius_scale > 0 and math.isfinite(wheel_radius_scale)):
+        raise ValueError(f"wheel_radius_scale must be finite and > 0, got {wheel_radius_scale}")
+    r = robot.wheel_radius_m * wheel_radius_scale
     e_d = wheel_diameter_ratio
     return WheelGeometry(
         left_radius_m=r * 2.0 / (1.0 + e_d),
