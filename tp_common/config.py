@@ -212,14 +212,16 @@ class PlantConfig:
     max_wheel_speed_radps: float
     #: Mean actual / nominal wheel radius: the linear scale error.
     wheel_radius_scale: float
-    #: Standard deviations of the disturbance of the body's speeds (m/s, rad/s)
-    #: and its correlation time (s): an Ornstein-Uhlenbeck process per axis.
-    disturbance_linear_mps: float
-    disturbance_angular_radps: float
+    #: The disturbance of the motion, which vanishes at rest: standard deviations
+    #: of a relative error of the speed (dimensionless) and of a curvature
+    #: (rad/m: yaw rate per metre driven), each an Ornstein-Uhlenbeck process
+    #: with this correlation time (s).
+    disturbance_speed_rel: float
+    disturbance_curvature_per_m: float
     disturbance_tau_s: float
 
     def validate(self) -> None:
-        _non_negative(self, "wheel_lag_s", "disturbance_linear_mps", "disturbance_angular_radps")
+        _non_negative(self, "wheel_lag_s", "disturbance_speed_rel", "disturbance_curvature_per_m")
         _positive(self, "max_wheel_speed_radps", "wheel_radius_scale", "disturbance_tau_s")
 
 

@@ -20,6 +20,10 @@ from tp_common.wire import CmdVel, EStop, decode_pose, encode_cmd_vel, encode_es
 ROOT = "tp/robot1"
 #: CLEAR-then-ENGAGE pairs sent; each is overtaken with probability about 0.45.
 TRIALS = 12
+#: Time for an ENGAGE to land and the robot to come to rest: the uplink (about
+#: 0.1 s), the driver's ramp and the wheels' lag (the default plant's three
+#: time constants: 0.45 s).
+STOP_S = 0.8
 
 
 def _config(tmp_path: Path, endpoint: str) -> Path:
@@ -134,13 +138,13 @@ def test_clear_then_engage_through_a_reordering_link_always_ends_latched(loop) -
     # The link obeys: a command moves the robot, an ENGAGE stops it, a CLEAR releases it.
     assert _moved_while_driving(robot, op) > 0.02
     op.estop(True)
-    time.sleep(0.3)
+    time.sleep(STOP_S)
     assert _moved_while_driving(robot, op) < 0.002
     op.estop(False)
     time.sleep(0.3)
     assert _moved_while_driving(robot, op) > 0.02
     op.estop(True)
-    time.sleep(0.3)
+    time.sleep(STOP_S)
 
     moved = []
     for _ in range(TRIALS):
@@ -161,13 +165,13 @@ def test_a_replayed_clear_and_a_clear_older_than_another_engage_release_nothing(
     op = Operator(session, "operator-test")
     monitor = Operator(session, "safety-monitor")
     op.estop(True)
-    time.sleep(0.3)
+    time.sleep(STOP_S)
     old_clear = op.estop(False)
     time.sleep(0.3)
     assert _moved_while_driving(robot, op) > 0.02  # released
 
     op.estop(True)
-    time.sleep(0.3)
+    time.sleep(STOP_S)
     raw = session.declare_publisher(f"{ROOT}/operator/out/estop")
     for _ in range(3):  # the captured CLEAR, replayed byte for byte
         raw.put(old_clear)
@@ -181,7 +185,7 @@ def test_a_replayed_clear_and_a_clear_older_than_another_engage_release_nothing(
     op._estop_seq += 1
     time.sleep(0.01)
     monitor.estop(True)
-    time.sleep(0.3)
+    time.sleep(STOP_S)
     raw.put(stale)
     time.sleep(0.3)
     assert _moved_while_driving(robot, op) < 0.002

@@ -34,7 +34,9 @@ def test_offline_results_are_deterministic_and_complete(tmp_path: Path) -> None:
     for est in ("measured", "ekf", "asekf", "replay"):
         for key in ("rmse_mm", "mean_mm", "max_mm", "heading_rmse_deg", "improvement_over_ekf_pct"):
             assert len(cert[est][key]["per_seed"]) == 2
-    assert cert["asekf"]["rmse_mm"]["mean"] < 0.2 * cert["ekf"]["rmse_mm"]["mean"]
+    # On the default, realistic plant the AS-EKF must be at least 60 % better
+    # than the EKF (the paper: about 72 %; the ideal plant gives about 95 %).
+    assert cert["asekf"]["rmse_mm"]["mean"] < 0.4 * cert["ekf"]["rmse_mm"]["mean"]
     for name in ("results.csv", "certain.rrd", "gamma.rrd", "fig_certain_moving_mean.png",
                  "fig_gamma_trajectory.png", "trajectory_certain.csv"):  # fmt: skip
         assert (a / name).stat().st_size > 0, name

@@ -17,11 +17,14 @@ import zenoh
 from conftest import start, write_config, zenoh_client
 from test_operator_process import LineWatcher, _query_channel
 
+from tp_common.config import load_config
 from tp_common.wire import Pose, decode_pose
 
-#: The robot's watchdog (default config) and its braking from the path's speed.
+#: The robot's watchdog (default config) and its braking from the path's speed:
+#: the driver's deceleration ramp, and then its wheels' speed loops settling
+#: (three time constants of the default plant's first-order lag: 95 %).
 WATCHDOG_S = 0.25
-BRAKING_S = 0.3 / 2.0
+BRAKING_S = 0.3 / 2.0 + 3.0 * load_config().remote.plant_config.wheel_lag_s
 
 
 def _config(tmp_path: Path, endpoint: str, legs: int = 6) -> Path:

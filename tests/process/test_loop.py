@@ -28,6 +28,11 @@ def _config(tmp_path: Path, endpoint: str, legs: int = 1, leg_m: float = 1.0) ->
         f"""
 [zenoh]
 endpoint = "{endpoint}"
+# These tests check the plumbing to the centimetre (the robot drove the leg it
+# was sent): on the ideal plant, whose wheels do what they are told. The
+# realistic plant is the plant's own tests' and the fault tests'.
+[remote]
+plant = "ideal"
 [channel.downlink.delay]
 model = "constant"
 mean_s = {DELAY_S}

@@ -20,7 +20,7 @@ DT_S = 0.002
 
 
 def _quiet(plant: PlantConfig) -> PlantConfig:
-    return dataclasses.replace(plant, disturbance_linear_mps=0.0, disturbance_angular_radps=0.0)
+    return dataclasses.replace(plant, disturbance_speed_rel=0.0, disturbance_curvature_per_m=0.0)
 
 
 def test_each_wheel_lags_its_command_first_order(cfg: RunConfig) -> None:
@@ -90,8 +90,8 @@ def test_the_disturbance_is_correlated_stationary_and_seeded(cfg: RunConfig) -> 
 
     d = disturbances(1)
     assert np.array_equal(d, disturbances(1)) and not np.array_equal(d, disturbances(2))
-    assert d[:, 0].std() == pytest.approx(beam.disturbance_linear_mps, rel=0.15)
-    assert d[:, 1].std() == pytest.approx(beam.disturbance_angular_radps, rel=0.15)
+    assert d[:, 0].std() == pytest.approx(beam.disturbance_speed_rel, rel=0.15)
+    assert d[:, 1].std() == pytest.approx(beam.disturbance_curvature_per_m, rel=0.15)
     lag = round(beam.disturbance_tau_s / DT_S)  # autocorrelation e^-1 at one tau
     r = np.corrcoef(d[:-lag, 0], d[lag:, 0])[0, 1]
     assert r == pytest.approx(math.exp(-1), abs=0.08)
@@ -118,3 +118,21 @@ def test_the_disturbance_moves_the_simulated_robot_not_only_its_encoders(
     assert qx / q_enc == pytest.approx(beam.wheel_radius_scale, abs=0.01)
     assert q_turn < 0.005
     assert runs["disturbed"][2] > 5 * q_turn  # the disturbance turned it
+
+
+def test_a_robot_at_rest_stays_at_rest_whatever_the_disturbance(cfg: RunConfig) -> None:
+    """The disturbance acts on motion: a stopped (watchdog, e-stop) robot does not creep."""
+    beam = cfg.remote.plants.beam
+    drive = WheelDrive(cfg.robot, beam, DT_S, np.random.default_rng(9), limit=True)
+    for _ in range(500):
+        drive.step(0.4, 0.3)
+    for _ in range(2000):  # brake to a stop and stay there for 3 s
+        left, right = drive.step(0.0, 0.0)
+    assert abs(left) < 1e-9 and abs(right) < 1e-9
+    poses = []
+    for plant in (beam, _quiet(beam)):  # in pybullet: exactly as an undisturbed one
+        with RobotSim(cfg.robot, DT_S, plant=plant, rng=np.random.default_rng(9)) as sim:
+            for _ in range(1500):
+                sim.step(0.0, 0.0)
+            poses.append(sim.pose())
+    assert poses[0] == poses[1]

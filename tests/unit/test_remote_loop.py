@@ -126,8 +126,11 @@ def cfg() -> RunConfig:
 
 @pytest.fixture
 def remote(cfg: RunConfig) -> RemoteConfig:
-    """The configured robot with its camera off (the camera is a process)."""
-    return dataclasses.replace(cfg.remote, camera_rate_hz=0.0)
+    """The configured robot with its camera off (the camera is a process), on the
+    ideal plant: these tests are of the loop, whose figures (distance driven,
+    odometry against truth) assume wheels that do what they are told;
+    tests/unit/test_plant.py is the plant's."""
+    return dataclasses.replace(cfg.remote, camera_rate_hz=0.0, plant="ideal")
 
 
 @pytest.fixture

@@ -7,9 +7,10 @@ into wheel speeds with the *nominal* kinematics. Then, in the robot:
 
 * each wheel's speed loop is first order (``wheel_lag_s``) and saturates at
   ``max_wheel_speed_radps``;
-* a correlated disturbance (an Ornstein-Uhlenbeck process on the body's forward
-  speed and yaw rate: floor, carpet edges, caster shimmy) moves the wheels
-  against the ground, so it moves the robot, not only its encoders;
+* a correlated disturbance (floor, carpet edges, caster shimmy: an
+  Ornstein-Uhlenbeck relative error of the speed and one of the curvature)
+  changes what the wheels do, so it moves the robot, not only its encoders; it
+  acts on motion only, so a robot at rest stays at rest;
 * the wheels are not the nominal ones: UMBMark's two systematic errors
   (``wheel_diameter_ratio`` E_d, ``wheelbase_scale`` E_b) and a mean radius
   ``wheel_radius_scale`` off the datasheet's.
@@ -38,8 +39,8 @@ INSTANT = PlantConfig(
     wheel_lag_s=0.0,
     max_wheel_speed_radps=math.inf,
     wheel_radius_scale=1.0,
-    disturbance_linear_mps=0.0,
-    disturbance_angular_radps=0.0,
+    disturbance_speed_rel=0.0,
+    disturbance_curvature_per_m=0.0,
     disturbance_tau_s=1.0,
 )
 
@@ -76,10 +77,11 @@ class WheelDrive:
         self._max = plant.max_wheel_speed_radps
         # AR(1) form of the Ornstein-Uhlenbeck disturbance, stationary from the start.
         self._rho = math.exp(-dt_s / plant.disturbance_tau_s)
-        self._sigma = np.array([plant.disturbance_linear_mps, plant.disturbance_angular_radps])
+        self._sigma = np.array([plant.disturbance_speed_rel, plant.disturbance_curvature_per_m])
         self._innovation = self._sigma * math.sqrt(1.0 - self._rho * self._rho)
         self._disturbed = bool(np.any(self._sigma > 0))
         self._rng = rng
+        #: The disturbance now: relative speed error, curvature (rad/m).
         self.disturbance = rng.normal(0.0, 1.0, 2) * self._sigma if self._disturbed else np.zeros(2)
         #: The wheels' speeds (left, right) now (rad/s).
         self.left = 0.0
@@ -111,7 +113,11 @@ class WheelDrive:
         d = self.disturbance
         d *= self._rho
         d += self._innovation * self._rng.standard_normal(2)
-        dl, dr = self._wheels(float(d[0]), float(d[1]))
+        # On the wheels' own motion: a speed error and a curvature, both zero at rest.
+        r = 1.0 / self._inv_radius
+        v = 0.5 * r * (self.left + self.right)
+        w = r * (self.right - self.left) / (2.0 * self._half_track)
+        dl, dr = self._wheels(float(d[0]) * v, float(d[0]) * w + float(d[1]) * abs(v))
         return self.left + dl, self.right + dr
 
 
