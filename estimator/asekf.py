@@ -168,6 +168,11 @@ class AsEkf(EstimatorBase):
         self._correct(C, S, np.concatenate(ys))
         return len(blocks)
 
+    def _apply(self, dx: np.ndarray) -> None:
+        """Add the correction ``dx`` (n,) of the whole state (clones in ring order)."""
+        self._X += dx.reshape(self._m, 3)
+        self._X[:, 2] = motion.wrap_angles(self._X[:, 2])
+
     def _correct(self, C: np.ndarray, S: np.ndarray, y: np.ndarray) -> None:
         """Apply the low-rank update with cross-covariance ``C^T`` (n, r), innovation
         covariance ``S`` (r, r) and innovation ``y`` (r,).
@@ -181,8 +186,7 @@ class AsEkf(EstimatorBase):
         """
         L = np.linalg.cholesky(np.linalg.inv(0.5 * (S + S.T)))
         W = L.T @ C  # (r, n)
-        self._X += (W.T @ (L.T @ y)).reshape(self._m, 3)
-        self._X[:, 2] = motion.wrap_angles(self._X[:, 2])
+        self._apply(W.T @ (L.T @ y))
         # In place: P is symmetric and C-ordered, so its transpose is the
         # Fortran-ordered view BLAS updates without a copy.
         out = dgemm(-1.0, W, W, beta=1.0, c=self._P.T, trans_a=1, overwrite_c=1)

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from estimator import motion
 from estimator.asekf import AsEkf, AsEkfPmf
+from estimator.asekf_dyn import AsEkfDyn
 from estimator.base import Estimator
 from estimator.ekf import Ekf
 from estimator.pmf import Cdf, OnlinePmf, horizon_from_cdf, pmf_from_cdf
 from estimator.replay import DeadReckoning, DelayedMeasurement, ReplayEkf
+from estimator.replay_dyn import ReplayDynEkf
 from tp_common.config import ESTIMATOR_NAMES, EstimatorConfig
 
 #: The horizon derived from a delay model covers this quantile of its delays ...
@@ -22,7 +25,7 @@ HORIZON_MARGIN = 1.2
 HORIZON_EXTRA_STEPS = 5
 
 assert set(ESTIMATOR_NAMES) == {
-    "measured", "ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning"
+    "measured", "ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning", "asekf_dyn", "replay_dyn"
 }  # fmt: skip
 
 
@@ -32,6 +35,21 @@ def noise_matrices(cfg: EstimatorConfig, dt_s: float) -> tuple[np.ndarray, np.nd
     Q = motion.process_noise(cfg.q_xy_m2_per_s, cfg.q_yaw_rad2_per_s, dt_s)
     R = np.diag([cfg.r_xy_m2, cfg.r_xy_m2, cfg.r_yaw_rad2])
     return P0, Q, R
+
+
+def dynamics_settings(cfg: EstimatorConfig, dt_s: float) -> dict[str, Any]:
+    """The keyword arguments of :class:`AsEkfDyn` and :class:`ReplayDynEkf` beyond
+    the noise matrices and the horizon, from ``[estimator.dynamics]``, for ticks
+    of ``dt_s`` (s)."""
+    d = cfg.dynamics
+    return {
+        "params": (d.lag_s, d.linear_gain, d.angular_gain),
+        "q_speed": (d.q_linear_m2_per_s3 * dt_s, d.q_angular_rad2_per_s3 * dt_s),
+        "learn": d.source == "online",
+        "params_var": (d.lag_std_s**2, d.gain_std**2, d.gain_std**2),
+        "q_params": (d.q_lag_s2_per_s * dt_s, d.q_gain_per_s * dt_s, d.q_gain_per_s * dt_s),
+        "gate_chi2": cfg.gate_chi2,
+    }
 
 
 def resolve_horizon(
@@ -84,6 +102,10 @@ def make_estimators(
             out[name] = AsEkfPmf(x0, P0, Q, R, pmf_from_cdf(delay_cdf, rate, N), gate)
         elif name == "replay":
             out[name] = ReplayEkf(x0, P0, Q, R, N, dt_s, gate)
+        elif name == "asekf_dyn":
+            out[name] = AsEkfDyn(x0, P0, Q, R, N, **dynamics_settings(cfg, dt_s))
+        elif name == "replay_dyn":
+            out[name] = ReplayDynEkf(x0, P0, Q, R, N, dt_s, **dynamics_settings(cfg, dt_s))
         elif name == "dead_reckoning":
             out[name] = DeadReckoning(x0, N, dt_s)
         else:

@@ -477,7 +477,41 @@ class OperatorConfig:
 #: Where the pmf mode's delay pmf comes from.
 PMF_SOURCES = ("model", "online")
 #: The estimators a run may compare.
-ESTIMATOR_NAMES = ("measured", "ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning")
+ESTIMATOR_NAMES = (
+    "measured", "ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning", "asekf_dyn", "replay_dyn"
+)  # fmt: skip
+#: Where asekf_dyn's response parameters come from.
+DYNAMICS_SOURCES = ("online", "calibration")
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """The velocity-response model of ``asekf_dyn`` and ``replay_dyn``
+    (``[estimator.dynamics]``): the body's speeds follow ``gain * command`` with
+    a first-order lag."""
+
+    #: "online": learn the parameters (the values below are the prior);
+    #: "calibration": use them as they are.
+    source: str
+    lag_s: float
+    linear_gain: float
+    angular_gain: float
+    #: Prior standard deviations of the parameters when learning.
+    lag_std_s: float
+    gain_std: float
+    #: Random-walk variance growth of the parameters when learning.
+    q_lag_s2_per_s: float
+    q_gain_per_s: float
+    #: Process noise of the speed states (variance growth rates).
+    q_linear_m2_per_s3: float
+    q_angular_rad2_per_s3: float
+
+    def validate(self) -> None:
+        if self.source not in DYNAMICS_SOURCES:
+            raise _FieldError("source", f"must be one of {', '.join(DYNAMICS_SOURCES)}")
+        _non_negative(self, "lag_s", "lag_std_s", "gain_std", "q_lag_s2_per_s", "q_gain_per_s")
+        _positive(self, "linear_gain", "angular_gain", "q_linear_m2_per_s3",
+                  "q_angular_rad2_per_s3")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -495,6 +529,7 @@ class EstimatorConfig:
     r_yaw_rad2: float
     p0_xy_m2: float
     p0_yaw_rad2: float
+    dynamics: DynamicsConfig
 
     def validate(self) -> None:
         if not self.run:
