@@ -40,6 +40,33 @@ MAX_LAG_S = 2.0
 MIN_GAIN, MAX_GAIN = 0.5, 1.5
 
 
+def response_mean(
+    s_full: list[float], u: np.ndarray, dt_s: float, params: tuple[float, float, float]
+) -> list[float]:
+    """The state after one step, without the Jacobian: ``s_full`` is the pose
+    followed by the extra states ((5,) or (8,), as plain floats); the same
+    arithmetic as :func:`response_step`'s state."""
+    return _mean(s_full, float(u[0]), float(u[1]), dt_s, params)[0]
+
+
+def _mean(
+    z: list[float], uv: float, uw: float, dt_s: float, params: tuple[float, float, float]
+) -> tuple[list[float], tuple[float, float, float, float, float, float, float]]:
+    """The step on plain floats, and the intermediates the Jacobian needs."""
+    learning = len(z) == 3 + DIM_LEARNING
+    tau, gv, gw = (z[5], z[6], z[7]) if learning else params
+    v, w = z[3], z[4]
+    a = math.exp(-dt_s / tau) if tau > 0.0 else 0.0
+    alpha = 1.0 - a
+    tv, tw = gv * uv - v, gw * uw - w
+    vn, wn = v + alpha * tv, w + alpha * tw
+    mid = z[2] + 0.5 * wn * dt_s
+    c, sn = math.cos(mid), math.sin(mid)
+    out = [z[0] + vn * dt_s * c, z[1] + vn * dt_s * sn, motion.wrap_angle(z[2] + wn * dt_s), vn, wn]
+    out += z[5:]
+    return out, (a, alpha, tv, tw, c, sn, tau)
+
+
 def response_step(
     x: np.ndarray, s: np.ndarray, u: np.ndarray, dt_s: float, params: tuple[float, float, float]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -59,24 +86,9 @@ def response_step(
     """
     e = len(s)
     learning = e == DIM_LEARNING
-    tau, gv, gw = (float(s[2]), float(s[3]), float(s[4])) if learning else params
-    v, w = float(s[0]), float(s[1])
     uv, uw = float(u[0]), float(u[1])
-    a = math.exp(-dt_s / tau) if tau > 0.0 else 0.0
-    alpha = 1.0 - a
-    tv, tw = gv * uv - v, gw * uw - w
-    vn, wn = v + alpha * tv, w + alpha * tw
-    mid = float(x[2]) + 0.5 * wn * dt_s
-    c, sn = math.cos(mid), math.sin(mid)
-    xn = np.array(
-        [
-            float(x[0]) + vn * dt_s * c,
-            float(x[1]) + vn * dt_s * sn,
-            motion.wrap_angle(float(x[2]) + wn * dt_s),
-        ]
-    )
-    sn_ = s.astype(float, copy=True)
-    sn_[0], sn_[1] = vn, wn
+    z, (a, alpha, tv, tw, c, sn, tau) = _mean(x.tolist() + s.tolist(), uv, uw, dt_s, params)
+    vn = z[3]
     n = 3 + e
     J = np.eye(n)
     # d(v', w') / d(v, w[, tau, g_v, g_w]): rows of the speeds.
@@ -92,7 +104,8 @@ def response_step(
     J[0, 2], J[1, 2] = A, B
     J[:3, 3:] = dpose @ dspeed
     J[3:5, 3:] = dspeed
-    return xn, sn_, J
+    zn = np.array(z)
+    return zn[:3], zn[3:], J
 
 
 def clamp_parameters(s: np.ndarray) -> None:
