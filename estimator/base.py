@@ -70,8 +70,17 @@ class EstimatorStats:
     duplicates: int = 0
     #: Normalised innovation squared of the last measurement considered.
     last_nis: float = math.nan
+    #: Sum and count of the NIS of every measurement considered (gated or not):
+    #: their mean is the filter's consistency, 3 for 3-dof measurements.
+    nis_sum: float = 0.0
+    nis_count: int = 0
 
-    def as_dict(self) -> dict[str, float | int]:
+    @property
+    def mean_nis(self) -> float | None:
+        """Mean NIS over the run; None before any (or for an estimator that has none)."""
+        return self.nis_sum / self.nis_count if self.nis_count else None
+
+    def as_dict(self) -> dict[str, float | int | None]:
         """The counters and the last NIS, for JSON and the display."""
         return {
             "predicts": self.predicts,
@@ -84,6 +93,7 @@ class EstimatorStats:
             "gate_recoveries": self.gate_recoveries,
             "duplicates": self.duplicates,
             "last_nis": self.last_nis,
+            "mean_nis": self.mean_nis,
         }
 
 
@@ -260,6 +270,9 @@ class EstimatorBase:
         passes the Mahalanobis gate (always, when gating is off)."""
         nis = nis3(y, S)
         self.stats.last_nis = nis
+        if math.isfinite(nis):
+            self.stats.nis_sum += nis
+            self.stats.nis_count += 1
         if self.gate_chi2 <= 0.0 or nis <= self.gate_chi2:
             self._refused_in_row = 0
             return True

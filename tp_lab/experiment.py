@@ -70,6 +70,8 @@ LABELS = {
     "asekf_pmf": "AS-EKF pmf",
     "replay": "replay",
     "dead_reckoning": "dead reck.",
+    "asekf_dyn": "AS-EKF dyn",
+    "replay_dyn": "replay dyn",
 }
 METRICS = ("rmse_mm", "mean_mm", "max_mm", "heading_rmse_deg")
 #: The estimators a live operator runs at 500 Hz beside the robot and the channel
@@ -299,6 +301,9 @@ def run_offline(
     metrics, errors = {}, {}
     for n, tr in tracks.items():
         metrics[n] = pose_errors(tr, traj.truth)
+        nis = ests[n].stats.mean_nis
+        if nis is not None:
+            metrics[n]["mean_nis"] = nis
         errors[n] = np.hypot(tr[:, 0] - traj.truth[:, 0], tr[:, 1] - traj.truth[:, 1]) * 1e3
     return RunOutcome(metrics, errors, tracks, traj)
 
@@ -326,7 +331,11 @@ def run_live(
     if proc.returncode != 0:
         raise RuntimeError(f"live run {scenario.name} seed {seed} failed:\n{proc.stderr[-2000:]}")
     run_dir = next(out_dir.iterdir())
-    metrics = json.loads((run_dir / "metrics.json").read_text())["metrics"]
+    summary = json.loads((run_dir / "metrics.json").read_text())
+    metrics = summary["metrics"]
+    for n, st in summary.get("estimator_stats", {}).items():
+        if n in metrics and st.get("mean_nis") is not None:
+            metrics[n]["mean_nis"] = st["mean_nis"]
     return metrics, run_dir / "trajectory.csv"
 
 
@@ -389,6 +398,9 @@ def aggregate(
         ests: dict[str, Any] = {}
         for n in exp.estimators:
             row = {m: _stat([r[n][m] for r in runs]) for m in METRICS}
+            if all(r[n].get("mean_nis") is not None for r in runs):
+                # The filter's consistency: 3 for 3-dof measurements.
+                row["mean_nis"] = _stat([r[n]["mean_nis"] for r in runs])
             base = [r[exp.baseline]["rmse_mm"] for r in runs]
             row[f"improvement_over_{exp.baseline}_pct"] = _stat(
                 [(1.0 - r[n]["rmse_mm"] / b) * 100.0 for r, b in zip(runs, base, strict=True)]
@@ -437,6 +449,17 @@ def format_table1(exp: Experiment, results: dict[str, Any]) -> str:
         lines.append(
             f"{sc['label'][:30]:<30} "
             + " ".join(f"{e[n]['rmse_mm']['mean']:>11.2f}" for n in names)
+        )
+    lines.append("")
+    lines.append("Mean NIS (a consistent filter: 3 for 3-dof measurements):")
+    for _name, sc in results.items():
+        e = sc["estimators"]
+        lines.append(
+            f"{sc['label'][:30]:<30} "
+            + " ".join(
+                f"{e[n]['mean_nis']['mean']:>11.2f}" if "mean_nis" in e[n] else f"{'-':>11}"
+                for n in names
+            )
         )
     return "\n".join(lines)
 
