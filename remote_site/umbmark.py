@@ -198,7 +198,9 @@ class Geometry:
     wheelbase_m: float
 
 
-def geometry(errors: Errors, side_m: float, robot: RobotConfig) -> Geometry:
+def geometry(
+    errors: Errors, side_m: float, robot: RobotConfig, radius_scale: float = 1.0
+) -> Geometry:
     """E_d, E_b and the corrected geometry from alpha and beta (Borenstein and Feng).
 
     Parameters
@@ -206,11 +208,17 @@ def geometry(errors: Errors, side_m: float, robot: RobotConfig) -> Geometry:
     errors : Errors
         Alpha and beta (rad).
     side_m : float
-        Side of the square (m).
+        Side of the square as the robot really drove it (m).
     robot : RobotConfig
         Nominal wheel radius and wheelbase (m).
+    radius_scale : float
+        Mean actual / nominal wheel radius, if measured apart (Borenstein and
+        Feng's scale error E_s). A turn by odometry really turns
+        ``90° * radius_scale / E_b``: the squares alone see only the wheelbase
+        relative to the mean wheel radius, and 1 (the default) reads that ratio
+        as E_b.
     """
-    e_b = (0.5 * math.pi) / (0.5 * math.pi - errors.alpha_rad)
+    e_b = radius_scale * (0.5 * math.pi) / (0.5 * math.pi - errors.alpha_rad)
     b = robot.track_width_m * e_b
     if errors.beta_rad == 0.0:
         e_d = 1.0
@@ -368,18 +376,25 @@ def analyse(
     ccw_m: Sequence[tuple[float, float]],
     side_m: float,
     robot: RobotConfig,
+    radius_scale: float = 1.0,
 ) -> UmbmarkResult:
-    """E_d, E_b and corrected geometry from the return errors of the runs (m)."""
+    """E_d, E_b and corrected geometry from the return errors of the runs (m).
+
+    ``side_m`` is the side by odometry; with a measured mean wheel radius scale
+    (see :func:`geometry`) the legs were really ``radius_scale * side_m`` long,
+    and the model is solved for those.
+    """
     cg_cw, cg_ccw = _mean(cw_m), _mean(ccw_m)
-    errors = solve_errors(cg_cw, cg_ccw, side_m)
-    first = first_order_errors(cg_cw, cg_ccw, side_m)
+    driven = radius_scale * side_m
+    errors = solve_errors(cg_cw, cg_ccw, driven)
+    first = first_order_errors(cg_cw, cg_ccw, driven)
     return UmbmarkResult(
         side_m=side_m,
         cw_m=tuple(cw_m),
         ccw_m=tuple(ccw_m),
         errors=errors,
-        estimate=geometry(errors, side_m, robot),
-        estimate_first_order=geometry(first, side_m, robot),
+        estimate=geometry(errors, driven, robot, radius_scale),
+        estimate_first_order=geometry(first, driven, robot, radius_scale),
     )
 
 
@@ -405,9 +420,23 @@ def run_umbmark(cfg: RunConfig, runs: int = 5, side_m: float = 4.0) -> UmbmarkRe
         wheelbase_scale=rc.wheelbase_scale,
     ) as sim:
         odom = Odometer(cfg.robot, rc.wheel_slip_std, rng)
-        cw = [drive_square(sim, odom, cfg.robot, side_m, clockwise=True) for _ in range(runs)]
-        ccw = [drive_square(sim, odom, cfg.robot, side_m, clockwise=False) for _ in range(runs)]
+        cw, ccw = drive_squares(sim, odom, cfg.robot, runs, side_m)
     return analyse(cw, ccw, side_m, cfg.robot)
+
+
+def drive_squares(
+    sim: RobotSim, odom: Odometer, robot: RobotConfig, runs: int, side_m: float
+) -> tuple[list[tuple[float, float]], list[tuple[float, float]]]:
+    """``runs`` squares clockwise, then ``runs`` counter-clockwise (:func:`drive_square`).
+
+    Returns
+    -------
+    tuple of list
+        The clockwise and the counter-clockwise return errors ``(x, y)`` (m).
+    """
+    cw = [drive_square(sim, odom, robot, side_m, clockwise=True) for _ in range(runs)]
+    ccw = [drive_square(sim, odom, robot, side_m, clockwise=False) for _ in range(runs)]
+    return cw, ccw
 
 
 def report(result: UmbmarkResult, cfg: RunConfig) -> str:

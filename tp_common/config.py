@@ -530,6 +530,10 @@ class EstimatorConfig:
     p0_xy_m2: float
     p0_yaw_rad2: float
     dynamics: DynamicsConfig
+    #: A calibration file (``tp-calibrate``) whose ``[estimator]`` tables are merged
+    #: over this section by the loader; "" for none. After loading, the resolved
+    #: absolute path of the file that was merged.
+    calibration: str
 
     def validate(self) -> None:
         if not self.run:
@@ -709,13 +713,68 @@ def _steps_to_seconds(raw: dict[str, Any]) -> None:
             table[f"{stem}_s"] = float(steps) / float(rate)
 
 
-def parse_config(user: dict[str, Any], default: dict[str, Any] | None = None) -> RunConfig:
-    """Merge a user's TOML table over the defaults and build a :class:`RunConfig`."""
+def _first_leaf(key: str, value: Any) -> tuple[str, Any]:
+    """The dotted key and value of the first plain value in a (nested) table."""
+    while isinstance(value, dict) and value:
+        name, value = next(iter(value.items()))
+        key = f"{key}.{name}"
+    return key, value
+
+
+def _merge_calibration(raw: dict[str, Any], base_dir: Path | None) -> None:
+    """Merge the file ``[estimator] calibration`` names over ``[estimator]`` (in place).
+
+    A relative path is taken from ``base_dir``, the directory of the run
+    configuration file that names it (the working directory when there is none),
+    so a run's config and its calibration can move together. The file may set
+    ``[estimator]`` keys only (a calibration is what the operator knows of the
+    robot, not how the robot is), and not ``calibration`` itself; the merged
+    values are checked as the section's own are.
+    """
+    est = raw.get("estimator")
+    name = est.get("calibration", "") if isinstance(est, dict) else ""
+    if not isinstance(name, str) or not name:
+        return
+    path = Path(name).expanduser()
+    if not path.is_absolute():
+        path = (base_dir if base_dir is not None else Path.cwd()) / path
+    path = path.resolve()
+    try:
+        with path.open("rb") as f:
+            table = tomllib.load(f)
+    except OSError as exc:
+        raise ConfigError(
+            "estimator.calibration", name, f"cannot read it ({exc.strerror})"
+        ) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("estimator.calibration", name, f"not valid TOML: {exc}") from None
+    where = f"only [estimator] keys may be set in the calibration file {path}"
+    for key, value in table.items():
+        if key != "estimator" or not isinstance(value, dict):
+            raise ConfigError(*_first_leaf(key, value), where)
+    over = table.get("estimator", {})
+    if "calibration" in over:
+        raise ConfigError("estimator.calibration", over["calibration"],
+                          f"a calibration file ({path}) cannot name another")  # fmt: skip
+    assert isinstance(est, dict)
+    raw["estimator"] = _merge(est, over)
+    raw["estimator"]["calibration"] = str(path)
+
+
+def parse_config(
+    user: dict[str, Any], default: dict[str, Any] | None = None, base_dir: Path | None = None
+) -> RunConfig:
+    """Merge a user's TOML table over the defaults and build a :class:`RunConfig`.
+
+    ``base_dir`` is where a relative ``[estimator] calibration`` path is taken
+    from (default: the working directory).
+    """
     default = copy.deepcopy(default if default is not None else _read_toml(default_config_path()))
     user = copy.deepcopy(user)
     _prepare_user_delays(user, default)
     raw = _merge(default, user)
     _steps_to_seconds(raw)
+    _merge_calibration(raw, base_dir)
     return _build_run(raw)
 
 
@@ -777,7 +836,7 @@ def with_channel_update(cfg: RunConfig, table: dict[str, Any]) -> RunConfig:
 def load_config(path: str | Path | None = None) -> RunConfig:
     """Load the default run, with the user's file at ``path`` merged over it."""
     user = _read_toml(Path(path)) if path is not None else {}
-    return parse_config(user)
+    return parse_config(user, base_dir=Path(path).resolve().parent if path is not None else None)
 
 
 __all__ = [
