@@ -10,13 +10,22 @@ one LAN must never see each other.
 Router topology (``tp-router``, see ``docs/deploy.md``): the router listens on
 ``[zenoh] endpoint`` and every process in client mode connects to it and listens
 nowhere.
+
+Without ``--zenoh-config`` a process starts from the shipped example config of
+its mode (``config/zenoh/peer.json5``, ``client.json5`` or ``router.json5``,
+:data:`BASE_CONFIGS`) with its endpoints replaced, so the transport limits
+written there (accept timeout and pending accepts against idle-socket floods,
+reconnection periods: ``docs/deploy.md``, "Transport limits") are set in one
+place and hold for every process, with or without a file.
 """
 
 from __future__ import annotations
 
 import json
 import re
+import resource
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import zenoh
@@ -27,6 +36,9 @@ from tp_common.config import ZenohConfig
 HUB_ROLE = "channel"
 #: ``tp-router``: listens on the configured endpoint when it runs.
 ROUTER_ROLE = "router"
+#: The shipped Zenoh config (in ``config/zenoh/``) a process of each mode starts
+#: from when no ``--zenoh-config`` is given.
+BASE_CONFIGS = {"peer": "peer.json5", "client": "client.json5", "router": "router.json5"}
 
 
 class SessionError(RuntimeError):
@@ -84,7 +96,7 @@ def build_zenoh_config(zcfg: ZenohConfig, role: str) -> zenoh.Config:
         except zenoh.ZError as exc:
             raise SessionError(f"--zenoh-config {path}: {_first_line(exc)}") from None
     else:
-        conf = zenoh.Config()
+        conf = base_config(zcfg.mode)
         conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("mode", json.dumps(zcfg.mode))
     if zcfg.config_file:
@@ -99,6 +111,12 @@ def build_zenoh_config(zcfg: ZenohConfig, role: str) -> zenoh.Config:
         _insert_endpoints(conf, "listen", eps.listen)
         _insert_endpoints(conf, "connect", eps.connect)
     return conf
+
+
+def base_config(mode: str) -> zenoh.Config:
+    """The shipped example config of ``mode`` (:data:`BASE_CONFIGS`), as loaded."""
+    text = resources.files("tp_config").joinpath("zenoh", BASE_CONFIGS[mode]).read_text()
+    return zenoh.Config.from_json5(text)
 
 
 def _insert_endpoints(conf: zenoh.Config, which: str, endpoints: tuple[str, ...]) -> None:
@@ -144,7 +162,28 @@ def open_session(zcfg: ZenohConfig, role: str) -> zenoh.Session:
         With one clear line (e.g. the port is already in use).
     """
     conf = build_zenoh_config(zcfg, role)
+    if json.loads(conf.get_json("listen/endpoints")):
+        raise_open_file_limit()
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         raise SessionError(_explain(_first_line(exc), endpoints_for(zcfg, role))) from None
+
+
+def raise_open_file_limit() -> int:
+    """Raise this process's soft limit of open files to the hard one; the new soft limit.
+
+    A process that listens holds a descriptor for every connection still in
+    Zenoh's handshake (up to ``accept_pending`` of them, for ``accept_timeout``);
+    out of descriptors, Zenoh's accept loop sleeps 100 ms per failed accept and
+    admits nobody (docs/deploy.md, "Transport limits"). The hard limit is the
+    administrator's to set.
+    """
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != hard:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+            soft = hard
+        except (ValueError, OSError):  # e.g. an infinite hard limit above the kernel's
+            pass
+    return soft
