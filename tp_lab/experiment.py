@@ -253,6 +253,8 @@ class RunOutcome:
     errors_mm: dict[str, np.ndarray]
     tracks: dict[str, np.ndarray]
     traj: Trajectory
+    #: Each estimator's counters (refusals, gate recoveries, NIS).
+    stats: dict[str, dict[str, float | int | None]] = field(default_factory=dict)
 
 
 def _seed(seed: int, name: str) -> np.random.Generator:
@@ -305,7 +307,9 @@ def run_offline(
         if nis is not None:
             metrics[n]["mean_nis"] = nis
         errors[n] = np.hypot(tr[:, 0] - traj.truth[:, 0], tr[:, 1] - traj.truth[:, 1]) * 1e3
-    return RunOutcome(metrics, errors, tracks, traj)
+    return RunOutcome(
+        metrics, errors, tracks, traj, {n: e.stats.as_dict() for n, e in ests.items()}
+    )
 
 
 def run_live(
