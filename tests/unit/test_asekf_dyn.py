@@ -133,7 +133,7 @@ def test_calibrated_without_lag_or_scale_error_it_predicts_as_the_asekf(cfg: Run
 
 
 def test_the_dynamics_source_is_checked(cfg: RunConfig) -> None:
-    with pytest.raises(ConfigError, match="estimator.dynamics.source"):
+    with pytest.raises(ConfigError, match=r"estimator\.dynamics\.source"):
         parse_config({"estimator": {"dynamics": {"source": "guess"}}})
     online = _estimators(cfg, ["asekf_dyn"], source="online")["asekf_dyn"]
     fixed = _estimators(cfg, ["asekf_dyn"], source="calibration")["asekf_dyn"]
