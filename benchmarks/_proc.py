@@ -4,7 +4,6 @@ process's descendants, free loopback ports and a peer Zenoh session."""
 from __future__ import annotations
 
 import os
-import socket
 from collections import defaultdict
 from pathlib import Path
 
@@ -13,9 +12,9 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    from tp_common.session import free_port as free
+
+    return free()
 
 
 def cpu_s(pid: int) -> float:
@@ -59,13 +58,6 @@ def peer_session(endpoint: str):  # type: ignore[no-untyped-def]
 
     Zenoh is imported here: the benchmarks' worker processes import this module
     before they need it."""
-    import json
+    from tp_common.session import join
 
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
+    return join(endpoint, "peer")

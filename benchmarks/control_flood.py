@@ -120,13 +120,9 @@ def flood(session, rate_hz: float, seconds: float, counts: dict[str, int]) -> No
 
 
 def _client_session(endpoint: str):  # type: ignore[no-untyped-def]
-    import zenoh
+    from tp_common.session import join
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
+    return join(endpoint, "client")
 
 
 def run(rate_hz: float, flood_s: float, peer: bool) -> dict[str, object]:

@@ -15,8 +15,6 @@ layer folders are on ``sys.path``; module names are unique across them).
 
 from __future__ import annotations
 
-import json
-import socket
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -27,6 +25,7 @@ import zenoh
 
 from tp_common import certs
 from tp_common.config import RunConfig, load_config
+from tp_common.session import free_port, join
 
 #: The layers, lowest first: folder name = marker name.
 LAYERS = ("unit", "loopback", "process")
@@ -42,13 +41,6 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         layer = item.path.parent.name
         if layer in LAYERS:
             item.add_marker(getattr(pytest.mark, layer))
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def write_config(path: Path, text: str) -> Path:
@@ -69,13 +61,9 @@ def start(module: str, *args: str, cwd: Path | None = None) -> subprocess.Popen[
 
 
 def zenoh_client(endpoint: str) -> zenoh.Session:
-    """A test session joined to the run at ``endpoint``, multicast scouting off."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
+    """A test session joined to the run at ``endpoint`` (a peer), built by the
+    project's own session set-up, multicast scouting off."""
+    return join(endpoint, "peer")
 
 
 @pytest.fixture

@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import re
 import resource
+import socket
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -168,6 +169,41 @@ def open_session(zcfg: ZenohConfig, role: str) -> zenoh.Session:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         raise SessionError(_explain(_first_line(exc), endpoints_for(zcfg, role))) from None
+
+
+#: The role of a session that is none of the run's processes (a tool, a test, a
+#: benchmark): it connects to the hub like the sites do.
+TOOL_ROLE = "tool"
+
+
+def join(endpoint: str, mode: str = "peer", config_file: str = "") -> zenoh.Session:
+    """A session of a tool, test or benchmark that joins the run at ``endpoint``
+    (the channel's, or the router's in client mode), built as the run's own
+    processes build theirs: the shipped config of ``mode`` (or ``config_file``,
+    e.g. a TLS identity's), multicast scouting off.
+
+    Raises
+    ------
+    SessionError
+        With one clear line.
+    """
+    zcfg = ZenohConfig(
+        mode=mode,
+        endpoint=endpoint,
+        connect=(endpoint,),
+        listen=(),
+        config_file=config_file,
+        namespace="tp",
+        robot_id="robot1",
+    )
+    return open_session(zcfg, TOOL_ROLE)
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port on ``host`` that is free right now (for tests and benchmarks)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
 
 
 def raise_open_file_limit() -> int:

@@ -53,6 +53,7 @@ from tp_common.config import (
     parse_config,
 )
 from tp_common.model.plant import Plant
+from tp_common.session import free_port
 from tp_common.trajectory import Trajectory, TrajectoryError, read_trajectory, write_trajectory
 from tp_lab.offline import (
     applied_commands,
@@ -316,7 +317,7 @@ def run_live(
     exp: Experiment, scenario: Scenario, seed: int, workdir: Path
 ) -> tuple[dict[str, dict[str, float]], Path]:
     """One live run of the real processes; the operator's metrics and its trajectory CSV."""
-    port = _free_port()
+    port = free_port()
     table = as_table(scenario.cfg)
     table["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{port}"
     table["channel"]["seed"] = int(seed)
@@ -341,14 +342,6 @@ def run_live(
         if n in metrics and st.get("mean_nis") is not None:
             metrics[n]["mean_nis"] = st["mean_nis"]
     return metrics, run_dir / "trajectory.csv"
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _toml_value(v: Any) -> str:

@@ -20,6 +20,8 @@ import zenoh
 from conftest import free_port, start, write_config
 from test_loop import PoseProbe
 
+from tp_common.session import join
+
 #: Constant downlink delay of the short runs (s).
 DELAY_S = 0.1
 #: Length of the one raster leg the operator drives (m).
@@ -94,11 +96,7 @@ def run_operator_leg(
 
 def client_session(endpoint: str, config_file: Path | None = None) -> zenoh.Session:
     """A test session in client mode to the router at ``endpoint`` (optionally from a file)."""
-    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
+    return join(endpoint, "client", str(config_file) if config_file else "")
 
 
 def test_loop_runs_with_every_process_a_client_of_tp_router(
