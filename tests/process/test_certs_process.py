@@ -17,13 +17,13 @@ from conftest import free_port, start
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import NameOID
-
-#: The installed console script (next to this interpreter in the venv).
 from test_certs import STATION, _run, _snapshot
 from test_router import client_session, stop_ok, wait_listening
 
 from tp_common import certs
+from tp_common.session import SessionError
 
+#: The installed console script (next to this interpreter in the venv).
 TP_CERTS = Path(sys.executable).with_name("tp-certs")
 
 
@@ -119,5 +119,5 @@ def test_an_added_identity_connects_to_the_running_router(
     # The same name from another CA is refused: the connection above was the CA's doing.
     rogue = tmp_path / "rogue"
     assert certs.main([str(rogue), f"--name={STATION}"]) == 0
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(SessionError, match="cannot open the Zenoh session"):
         client_session(tls_router, rogue / f"{STATION}.json5").close()

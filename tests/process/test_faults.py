@@ -27,12 +27,14 @@ WATCHDOG_S = 0.25
 BRAKING_S = 0.3 / 2.0 + 3.0 * load_config().remote.plant_config.wheel_lag_s
 
 
-def _config(tmp_path: Path, endpoint: str, legs: int = 6) -> Path:
+def _config(tmp_path: Path, endpoint: str, legs: int = 6, plant: str = "beam") -> Path:
     return write_config(
         tmp_path / "run.toml",
         f"""
 [zenoh]
 endpoint = "{endpoint}"
+[remote]
+plant = "{plant}"
 [channel.downlink.delay]
 model = "constant"
 mean_s = 0.05
@@ -173,7 +175,11 @@ def _assert_stopped(truth: TruthProbe, t_kill: float) -> float:
 def test_kill_channel_robot_stops_operator_told_loop_recovers(
     tmp_path: Path, endpoint: str, procs: list[subprocess.Popen[str]]
 ) -> None:
-    cfg = str(_config(tmp_path, endpoint))
+    # The ideal plant: the recovery check compares the estimator's error after
+    # the outage with its error before. On the beam plant the robot starting
+    # again from rest adds the motion model's own error over the wheels' lag
+    # (about 4 mm against 1.4 mm), which is the plant's, not the recovery's.
+    cfg = str(_config(tmp_path, endpoint, plant="ideal"))
     channel = start("channel", "--config", cfg)
     procs.append(channel)
     procs.append(start("remote_site", "--config", cfg))

@@ -39,9 +39,6 @@ import msgpack
 import numpy as np
 import zenoh
 from conftest import start, write_config, zenoh_client
-
-#: Bad payloads fed to each subscriber of a process (``TP_FUZZ_N`` overrides it for
-#: a quick local try; the suite runs with the default).
 from test_fuzz import SEED, BadPayloads, bad_payloads
 
 from tp_common.wire import (
@@ -54,6 +51,8 @@ from tp_common.wire import (
     encode_pose,
 )
 
+#: Bad payloads fed to each subscriber of a process (``TP_FUZZ_N`` overrides it for
+#: a quick local try; the suite runs with the default).
 N_BAD = int(os.environ.get("TP_FUZZ_N", "100000"))
 
 

@@ -26,10 +26,6 @@ from tp_common.wire import (
     decode_pose,
 )
 
-#: Bad payloads fed to each subscriber of a process (``TP_FUZZ_N`` overrides it for
-#: a quick local try; the suite runs with the default).
-
-
 #: Seed of every generator in this file.
 SEED = 8
 
