@@ -184,25 +184,27 @@ class EstimatorBase:
         self._seen_order: deque[int] = deque()
         self._refused_in_row = 0
         self._ungated_left = 0
-        self._last_u = np.zeros(2)
+        self._last_u = (0.0, 0.0)
 
     def predict(self, u: np.ndarray, dt_s: float) -> None:
         """Advance one tick of ``dt_s`` (s) with command ``u`` = (linear m/s,
         angular rad/s); a refused command is replaced by the last valid one."""
         try:
-            v, w = float(u[0]), float(u[1])
+            ua: np.ndarray | None = np.asarray(u, dtype=float)
+            v, w = float(ua[0]), float(ua[1])  # type: ignore[index]
         except (TypeError, ValueError, IndexError):
-            v = w = math.nan
+            ua, v, w = None, math.nan, math.nan
+        # NaN fails both comparisons: a non-finite command is refused here too.
         if (
-            math.isfinite(v)
-            and math.isfinite(w)
+            ua is not None
             and abs(v) <= motion.ABSURD_LINEAR_MPS
-            and abs(w) <= motion.ABSURD_ANGULAR_RADPS
+            and abs(w) <= (motion.ABSURD_ANGULAR_RADPS)
         ):
-            self._last_u = np.array((v, w))
+            self._last_u = (v, w)
         else:
             self.stats.rejected_commands += 1
-        self._predict(self._last_u, dt_s)
+            ua = np.array(self._last_u)
+        self._predict(ua, dt_s)
         self.stats.predicts += 1
 
     def _predict(self, u: np.ndarray, dt_s: float) -> None:  # pragma: no cover - abstract

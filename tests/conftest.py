@@ -7,7 +7,9 @@ The tests come in three layers, one folder and one marker each (registered in
   driven with synthetic inputs);
 * ``loopback/``: real Zenoh sessions (or servers) inside the test process, on
   loopback;
-* ``process/``: the real console scripts as subprocesses, ended with SIGINT.
+* ``process/``: the real console scripts as subprocesses, ended with SIGINT;
+* ``soak/``: no sockets or subprocesses either, but long (a million steps):
+  kept out of the unit layer's inner loop.
 
 A test module of one layer may import helpers from a module of a lower one (the
 layer folders are on ``sys.path``; module names are unique across them).
@@ -28,7 +30,7 @@ from tp_common.config import RunConfig, load_config
 from tp_common.session import free_port, join
 
 #: The layers, lowest first: folder name = marker name.
-LAYERS = ("unit", "loopback", "process")
+LAYERS = ("unit", "loopback", "process", "soak")
 _HERE = Path(__file__).resolve().parent
 for _layer in reversed(LAYERS):
     if str(_HERE / _layer) not in sys.path:

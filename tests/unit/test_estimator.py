@@ -155,22 +155,6 @@ def test_gate_rejects_outliers(make) -> None:  # type: ignore[no-untyped-def]
     np.testing.assert_array_equal(f.x, x)
 
 
-def test_covariance_stays_symmetric_positive_definite_for_a_million_steps() -> None:
-    """10^6 predicts, a precise measurement every 4th (250,000 updates)."""
-    f = AsEkf(np.zeros(3), P0, Q, R, 3)
-    rng = np.random.default_rng(1)
-    noise = rng.normal(0, 2e-3, (250_000, 3))
-    u = np.array([0.3, 0.2])
-    for k in range(1_000_000):
-        f.predict(u, DT)
-        if k % 4 == 0:
-            f.update(f.estimate_at(k % 3) + noise[k // 4], k % 3)
-    _, P = f.augmented()
-    np.testing.assert_array_equal(P, P.T)
-    assert np.linalg.eigvalsh(P).min() > 0.0
-    assert np.linalg.eigvalsh(f.P).min() > 1e-9
-
-
 def test_delay_pmfs_from_models() -> None:
     rate = 500.0
     for model in (ConstantDelay(0.1), GammaDelay(0.1, 0.02), GaussianDelay(0.1, 0.01)):
