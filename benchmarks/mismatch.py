@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import multiprocessing
 import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -60,12 +61,21 @@ def cell(args: tuple[float, float, float, int]) -> tuple[float, float, float, in
     return lag, scale, qf, seed, {n: {**oc.metrics[n], **oc.stats[n]} for n in oc.metrics}
 
 
+def _one_thread() -> None:
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=1)
     args = parser.parse_args()
     jobs = list(itertools.product(LAGS_S, SCALES, Q_FACTORS, range(args.seeds)))
-    with ProcessPoolExecutor(os.cpu_count() or 1) as pool:
+    # One BLAS thread a worker, as tp-experiment does: BLAS's own threads would
+    # spin against the other worker.
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(os.cpu_count() or 1, mp_context=ctx, initializer=_one_thread) as pool:
         results = list(pool.map(cell, jobs))
     print(f"{'lag s':>6} {'scale':>6} {'q x':>5} {'EKF mm':>8} {'AS-EKF mm':>10} "
           f"{'ratio':>6} {'refused':>8} {'recov.':>6} {'NIS':>6}")  # fmt: skip
