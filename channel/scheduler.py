@@ -99,6 +99,9 @@ class Scheduler:
         self._cond = threading.Condition()
         self._counter = itertools.count()
         self._stopping = False
+        # Entries taken off the heap and not yet released: while there are any,
+        # nothing may be released by a caller (it would overtake them).
+        self._in_flight = 0
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -130,12 +133,14 @@ class Scheduler:
 
     def due_now(self, target_s: float) -> bool:
         """Whether a message for ``target_s`` may be released at once by the caller:
-        it is due, and nothing scheduled is due before it (so order is kept)."""
+        it is due, nothing scheduled is due before it, and the release thread is
+        not in the middle of releasing (so order is kept: a message with the same
+        delay as the one being released must not overtake it)."""
         now = time.monotonic()
         if target_s > now:
             return False
         with self._cond:
-            return not self._heap or self._heap[0][0] > now
+            return self._in_flight == 0 and (not self._heap or self._heap[0][0] > now)
 
     def _take_due(self) -> list[_Entry] | None:
         """Wait until something is due and pop it (with whatever else is due); ``None``
@@ -151,6 +156,7 @@ class Scheduler:
                     due = [heapq.heappop(heap)]
                     while heap and heap[0][0] <= now and len(due) < MAX_BATCH:
                         due.append(heapq.heappop(heap))
+                    self._in_flight = len(due)
                     return due
                 if wait > SPIN_S:
                     self._cond.wait(None if wait == math.inf else wait - SPIN_S)
@@ -169,3 +175,5 @@ class Scheduler:
                 release()
                 if stats is not None:
                     stats.record(time.monotonic() - target)
+            with self._cond:
+                self._in_flight = 0

@@ -24,7 +24,6 @@ what arrives into it and what it returns out. Decisions made here:
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -44,6 +43,7 @@ from operator_site.metrics import format_table
 from operator_site.report import evaluate, percentiles
 from operator_site.sources import CommandSource, make_source
 from operator_site.views import Views
+from tp_common import jsonio
 from tp_common.cli import StopFlag
 from tp_common.config import RunConfig
 from tp_common.session import open_session
@@ -428,5 +428,5 @@ def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
         "estimator_stats": {k: e.stats.as_dict() for k, e in loop.estimators.items()},
     }
     metrics_path = station.run_dir / "metrics.json"
-    _write_atomic(metrics_path, json.dumps(summary, indent=2))
+    _write_atomic(metrics_path, jsonio.dumps(summary, indent=2))
     return RunResult(station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary)

@@ -44,6 +44,7 @@ from threadpoolctl import threadpool_limits
 from operator_site.estimators import make_estimators
 from operator_site.metrics import pose_errors
 from operator_site.paths import raster_path
+from tp_common import jsonio
 from tp_common.cli import EXIT_USAGE
 from tp_common.config import (
     ESTIMATOR_NAMES,
@@ -743,7 +744,7 @@ def run_experiment(
             report["offline_on_live_trajectory_asekf_rmse_mm"] = {
                 k: _stat(v) for k, v in live_offline.items()
             }
-        (tmp / "results.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+        (tmp / "results.json").write_text(jsonio.dumps(report, indent=2, sort_keys=True) + "\n")
         write_csv(tmp / "results.csv", exp, results)
         for name, oc in first.items():
             write_rrd(tmp / f"{name}.rrd", name, oc)

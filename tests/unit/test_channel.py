@@ -177,3 +177,32 @@ def test_robots_flag() -> None:
     for bad in (["r1,*"], ["a/b"], ["r1,,r2"], ["x$y"]):
         with pytest.raises(ConfigError, match="--robots"):
             robot_ids(bad)
+
+
+def test_nothing_overtakes_a_message_the_release_thread_is_releasing() -> None:
+    """A message due at once may be forwarded by its receiver only when the release
+    thread is not still publishing an earlier one (equal delays never reorder)."""
+    import threading
+    import time
+
+    from channel.scheduler import Scheduler
+
+    sched = Scheduler()
+    started, finish = threading.Event(), threading.Event()
+
+    def slow_release() -> None:
+        started.set()
+        finish.wait(5.0)
+
+    try:
+        sched.schedule(time.monotonic(), slow_release)
+        assert started.wait(5.0)
+        assert not sched.due_now(time.monotonic())  # the earlier one is being released
+        finish.set()
+        deadline = time.monotonic() + 5.0
+        while not sched.due_now(time.monotonic()) and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert sched.due_now(time.monotonic())
+    finally:
+        finish.set()
+        sched.close()
