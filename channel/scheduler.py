@@ -79,7 +79,7 @@ class ReleaseStats:
 
 
 #: The last stretch before a target (s) is waited by yielding, not by sleeping.
-SPIN_S = 300e-6
+SPIN_S = 0.0
 #: Most messages released in one turn of the lock.
 MAX_BATCH = 256
 

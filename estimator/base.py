@@ -118,6 +118,11 @@ class Estimator(Protocol):
         """Advance one tick of ``dt_s`` (s) with command ``u`` = (linear m/s, angular rad/s)."""
         ...
 
+    def predict_batch(self, us: np.ndarray, dt_s: float) -> np.ndarray:
+        """Advance ``len(us)`` ticks, one a row of ``us`` (k, 2); the estimate
+        after each (k, 3). The same steps as :meth:`predict` row by row."""
+        ...
+
     def update(self, z: np.ndarray, lag_steps: int, seq: int | None = None) -> bool:
         """Fuse a measurement ``z`` = (x, y, yaw) taken ``lag_steps`` ticks ago.
 
@@ -206,6 +211,28 @@ class EstimatorBase:
             ua = np.array(self._last_u)
         self._predict(ua, dt_s)
         self.stats.predicts += 1
+
+    def predict_batch(self, us: np.ndarray, dt_s: float) -> np.ndarray:
+        """Advance ``len(us)`` ticks, one a row of ``us`` (k, 2), in one call (a
+        loop that wakes less often than it ticks runs the ticks due at once);
+        the estimate after each tick (k, 3). Exactly the steps of :meth:`predict`
+        row by row, the admission too, without its per-call overhead."""
+        us = np.asarray(us, dtype=float).reshape(-1, 2)
+        out = np.empty((len(us), 3))
+        valid = (np.abs(us[:, 0]) <= motion.ABSURD_LINEAR_MPS) & (
+            np.abs(us[:, 1]) <= motion.ABSURD_ANGULAR_RADPS
+        )  # NaN fails both comparisons
+        for i, ok in enumerate(valid.tolist()):
+            if ok:
+                u = us[i]
+                self._last_u = (float(u[0]), float(u[1]))
+            else:
+                self.stats.rejected_commands += 1
+                u = np.array(self._last_u)
+            self._predict(u, dt_s)
+            out[i] = self.x
+        self.stats.predicts += len(us)
+        return out
 
     def _predict(self, u: np.ndarray, dt_s: float) -> None:  # pragma: no cover - abstract
         """Advance one tick with an admitted command (2,)."""

@@ -2,25 +2,34 @@
 network, no display library, no sleeping and no clock inside.
 
 :class:`OperatorLoop` is driven from outside (:mod:`operator_site.node` wires it
-to Zenoh, rerun and the clock; a test drives it with synthetic inputs):
-
-* :meth:`OperatorLoop.tick` once a tick, with what arrived (:class:`TickInput`)
-  and the time; it returns what to send and what to draw (:class:`TickOutput`);
-* :meth:`OperatorLoop.on_poses` whenever poses arrive between ticks;
-* :meth:`OperatorLoop.catch_up` for ticks the caller could not keep up with;
-* :meth:`OperatorLoop.halt` for the zero commands sent at the end.
+to Zenoh, rerun and the clock; a test drives it with synthetic inputs): the
+caller wakes it when something is due (:meth:`OperatorLoop.next_due_ns`) or
+poses have arrived, and calls :meth:`OperatorLoop.advance` with what arrived
+and the time. The loop runs every tick due by then, in a batch (the paper's
+500 Hz step, whatever the wake-up rate), fuses the poses and returns what to
+send and what to draw (:class:`TickOutput`); :meth:`OperatorLoop.halt` gives
+the zero commands sent at the end.
 
 Times are wall-clock nanoseconds (``time.time_ns()`` live), the clock the poses'
-stamps are on: the tick's time, and each pose's arrival (:class:`Arrival`). Run
-time on the display is ``ticks * dt_s``.
+stamps are on. Tick ``k`` is due at ``start + k * dt_s`` (``start``: the time
+given to the constructor) and its estimate is the robot's pose at that time;
+run time on the display is ``ticks * dt_s``.
 
 Decisions made here:
 
 * Every received pose reaches the known-lag AS-EKF with its own lag (from its
   ``stamp_ns``; the sites' clocks are synchronised, by NTP across hosts),
-  whatever order it arrives in. It is fused as soon as it is handed over
-  (:meth:`OperatorLoop.on_poses`), not at the next tick, with its lag at the
-  time of the current estimate (the last tick's).
+  whatever order it arrives in. It is fused as soon as it is handed over, at
+  the newest tick due then, with its lag from that tick's time; that tick's
+  estimate includes it. Poses are told apart by their source's session and
+  ``seq``: a restarted robot counts from 0 again, and its poses are fused at
+  once, not taken for duplicates.
+* Commands go out every ``command_every`` ticks (``[operator]
+  command_rate_hz``); the robot holds the last one in between, and the
+  estimators are driven with it. When several command ticks fell due in one
+  wake-up (a stalled machine), the source moves on through all of them, as
+  time does, and only the newest command is sent (an older one would be stale
+  on arrival).
 * The feedback age is the time since the newest arrival (not the newest stamp:
   a link that is slow but alive is not a lost feedback).
 * The estimators are driven by the commands as the robot applies them (round-trip
@@ -34,9 +43,8 @@ Decisions made here:
   when one arrives. The robot's liveliness token gone -> the loop sends zero
   commands, no longer asks its command source (a scripted path pauses where it
   was) and says so; the token back -> the source resumes.
-* Ticks the caller could not keep up with (a stalled machine) are predicted
-  with the command the robot keeps applying (the last one sent), not dropped;
-  a scripted source moves on through them as time does.
+* A display frame is drawn for the newest display tick of a batch, a view
+  asked for at the newest view tick; at most one image a wake-up.
 """
 
 from __future__ import annotations
@@ -54,6 +62,7 @@ from estimator.base import Estimator
 from operator_site.estimators import make_estimators
 from operator_site.roundtrip import CommandTimeline
 from operator_site.sources import CommandSource
+from tp_common.bounded import LruDict
 from tp_common.config import RunConfig
 from tp_common.model.room import ScriptedPath
 from tp_common.wire import CameraFrame, CmdVel, Pose
@@ -73,6 +82,10 @@ SAMPLES_KEPT = 100_000
 LOOP_JITTER_S = 0.05
 #: Zero commands sent when the loop ends (one may be lost on the way).
 HALT_COMMANDS = 3
+#: Sessions of the robot remembered (a pose of a forgotten one counts as a restart).
+MAX_SESSIONS = 64
+#: Bits of a pose's identity that hold its ``seq`` (the rest: its session's number).
+SEQ_BITS = 40
 
 
 class Arrival(NamedTuple):
@@ -146,20 +159,22 @@ class ViewRequest:
 
 @dataclass(frozen=True)
 class TickOutput:
-    """What one tick sends and draws."""
+    """What one wake-up of the loop sends and draws."""
 
-    #: The command to publish.
-    command: CmdVel
-    #: Run time of the tick (s).
+    #: The commands to publish (none between command ticks).
+    commands: tuple[CmdVel, ...]
+    #: Run time of the newest tick run (s).
     t_s: float
+    #: Ticks run in this wake-up (the display is pumped once for each).
+    ticks: int
     events: tuple[Event, ...]
-    #: A display frame, at the display rate.
+    #: A display frame, when a display tick was run.
     frame: DisplayFrame | None
-    #: At most one image a tick (the delayed camera first); none: pump the display.
+    #: At most one image a wake-up (the delayed camera first); none: pump the display.
     image: Image | None
-    #: A view to render, at the view rate.
+    #: A view to render, when a view tick was run.
     view_request: ViewRequest | None
-    #: The source is done and the run has settled: stop ticking.
+    #: The source is done and the run has settled: stop.
     finished: bool
 
 
@@ -181,16 +196,24 @@ class Recorder:
             grown[: len(tr)] = tr
             self.tracks[n] = grown
 
-    def add(self, tick_ns: int, applied: np.ndarray, estimates: dict[str, np.ndarray]) -> None:
-        """Record one tick."""
-        if self.n == len(self.tick_ns):
+    def add(self, tick_ns: np.ndarray, applied: np.ndarray, estimates: dict[str, np.ndarray]) -> None:
+        """Record a batch of ticks: their times (k,), the commands applied (k, 2)
+        and each estimator's estimates (k, 3)."""
+        k = len(tick_ns)
+        while self.n + k > len(self.tick_ns):
             self._grow()
-        i = self.n
-        self.tick_ns[i] = tick_ns
-        self.applied[i] = applied
+        i, j = self.n, self.n + k
+        self.tick_ns[i:j] = tick_ns
+        self.applied[i:j] = applied
         for name, x in estimates.items():
-            self.tracks[name][i] = x
-        self.n += 1
+            self.tracks[name][i:j] = x
+        self.n = j
+
+    def amend(self, estimates: dict[str, np.ndarray]) -> None:
+        """Replace the newest tick's estimates (3,) (after a fusion in it)."""
+        if self.n:
+            for name, x in estimates.items():
+                self.tracks[name][self.n - 1] = x
 
 
 class LinkState:
@@ -214,6 +237,13 @@ class LinkState:
         self.robot_gone = False
         self.robot_losses = 0
 
+    def restart(self, p: Pose) -> None:
+        """The robot restarted (a new session): its ``seq`` counts from 0 again,
+        so the loss is counted afresh from ``p``."""
+        self.seq_ring[:] = -1
+        self.newest_seq = -1
+        self.first_seq = p.seq + 1
+
     def remember(self, p: Pose) -> None:
         """Count a received pose (for the loss) and keep the newest by stamp."""
         self.seq_ring[p.seq % SEQ_RING] = p.seq
@@ -231,6 +261,11 @@ class LinkState:
             return math.nan
         got = np.count_nonzero((self.seq_ring >= lo) & (self.seq_ring <= hi))
         return 1.0 - got / (hi - lo + 1)
+
+
+def _next_multiple(k: int, every: int) -> int:
+    """The first multiple of ``every`` at or after ``k``."""
+    return -(-k // every) * every
 
 
 def _every(rate_hz: float, of_hz: float) -> int:
@@ -252,12 +287,21 @@ class OperatorLoop:
     sender : the sender id the commands carry.
     """
 
-    def __init__(self, cfg: RunConfig, source: CommandSource, first: Arrival, sender: str) -> None:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        source: CommandSource,
+        first: Arrival,
+        sender: str,
+        start_ns: int | None = None,
+    ) -> None:
         op = cfg.operator
-        now_ns = first.arrived_ns
         first_pose = first.pose
         self.cfg = cfg
         self.dt_s = op.dt_s
+        self._dt_ns = round(op.dt_s * 1e9)
+        #: When tick 0 is due (ns): the first pose's arrival unless given.
+        self.start_ns = first.arrived_ns if start_ns is None else start_ns
         self.source = source
         self.sender = sender
         self.x0 = np.array([first_pose.x, first_pose.y, first_pose.yaw])
@@ -281,20 +325,54 @@ class OperatorLoop:
         #: Landing poses drawn: (seq of the command, x, y).
         self.landings: list[tuple[int, float, float]] = []
         self.ticks = 0
+        #: Ticks run later than a command period after they were due (a stall).
+        self.late_ticks = 0
+        #: Command ticks whose command was not sent (a newer one was due too).
+        self.skipped_commands = 0
+        #: Robot restarts seen (poses from a new session).
+        self.restarts = 0
         self._seq = 0
+        self._command_every = op.command_every
+        self._late_ns = round(op.command_dt_s * 1e9)
         self._display_every = _every(op.rate_hz, op.display_rate_hz)
         self._view_every = _every(op.rate_hz, op.view_rate_hz)
         self._error_every = _every(op.rate_hz, op.view_error_rate_hz)
         self._settle_ticks = round(op.settle_s * op.rate_hz)
         self._done_at: int | None = None
-        self._state_ns = now_ns
-        self._last_arrival_ns = now_ns
+        # The estimate is of the pose at the time of the last tick run.
+        self._state_ns = self.start_ns - self._dt_ns
+        self._last_arrival_ns = first.arrived_ns
         self._age_s = 0.0
         self._commanding = False
         self._control_pose = self.x0
         self._last_cmd = (0.0, 0.0)
+        # Sessions of the robot seen, numbered: a pose's identity is (session, seq).
+        self._sessions: LruDict[str, int] = LruDict(MAX_SESSIONS)
+        self._sessions.put(first_pose.sender, 0)
+        self._session_count = 1
+        self._restarted_events: list[Event] = []
 
     # -- what the caller drives ------------------------------------------------------
+
+    def start(self, now_ns: int) -> None:
+        """Start the run's ticks at ``now_ns`` (ns): tick 0 is due then."""
+        if self.ticks:
+            raise RuntimeError("the loop has already run")
+        self.start_ns = now_ns
+        self._state_ns = now_ns - self._dt_ns
+
+    def due_ns(self, tick: int) -> int:
+        """When ``tick`` is due (ns, wall clock)."""
+        return self.start_ns + tick * self._dt_ns
+
+    def next_due_ns(self) -> int:
+        """When the loop must next be woken even if nothing arrives (ns): the next
+        tick that sends a command, draws a frame or asks for a view."""
+        k = self.ticks
+        due = [_next_multiple(k, self._command_every), _next_multiple(k, self._display_every)]
+        if self._view_every:
+            due.append(_next_multiple(k, self._view_every))
+        return self.due_ns(min(due))
 
     def note_poses(self, arrivals: Sequence[Arrival]) -> None:
         """Poses that arrived while the run was set up, before its start: counted
@@ -302,47 +380,47 @@ class OperatorLoop:
         fused (they are older than the estimators' start)."""
         self._arrived(arrivals)
         for a in arrivals:
+            self._identity(a.pose)
             self.link.remember(a.pose)
 
-    def on_poses(self, arrivals: Sequence[Arrival]) -> None:
-        """Fuse poses as they arrive between ticks, each with its lag at the time
-        of the current estimate."""
-        self._arrived(arrivals)
-        self._fuse(arrivals)
-
-    def tick(self, inputs: TickInput, now_ns: int) -> TickOutput:
-        """One tick at ``now_ns`` (ns): take what arrived, pick and return the
-        command, predict, fuse, and return what to draw."""
-        t_s = self.ticks * self.dt_s
+    def advance(self, inputs: TickInput, now_ns: int) -> TickOutput:
+        """Wake up at ``now_ns`` (ns): take what arrived, run every tick due by
+        then (the commands, the predictions), fuse the poses at the newest tick,
+        and return what to send and draw."""
         self._arrived(inputs.poses)
         for p in inputs.truth:
             self.truth.append((p.stamp_ns, p.x, p.y, p.yaw, p.cmd_seq))
         events = self._presence(inputs.presence) + self._feedback(now_ns)
-        cmd = self._command(now_ns)
-        u = self.timeline.applied(self.ticks)
-        for est in self.estimators.values():
-            est.predict(u, self.dt_s)
-        self._state_ns = now_ns
-        self._fuse(inputs.poses)
-        self.recorder.add(now_ns, u, {n: e.x for n, e in self.estimators.items()})
-        frame = self._frame(now_ns, t_s, cmd.seq) if self.ticks % self._display_every == 0 else None
-        image = self._image(inputs)
-        view = self._view_request()
-        self.ticks += 1
-        return TickOutput(cmd, t_s, tuple(events), frame, image, view, self._settled())
-
-    def catch_up(self, times_ns: Sequence[int]) -> None:
-        """Ticks the caller could not keep up with, at ``times_ns`` (ns): predicted
-        with the last command sent, which the robot keeps applying."""
-        for t_ns in times_ns:
-            if self._commanding and not self.source.done:
-                self.source.next(self._control_pose)
-            self.timeline.sent(self.ticks, -1, 0, self._last_cmd)
-            u = self.timeline.applied(self.ticks)
-            for est in self.estimators.values():
-                est.predict(u, self.dt_s)
-            self.recorder.add(t_ns, u, {n: e.x for n, e in self.estimators.items()})
-            self.ticks += 1
+        events += self._restarted_events
+        self._restarted_events = []
+        last = (now_ns - self.start_ns) // self._dt_ns  # the newest tick due
+        send_at = last - last % self._command_every  # the newest command tick due
+        first = self.ticks
+        commands: list[CmdVel] = []
+        drew = viewed = False
+        # Two batches: up to the command tick due, then from it, so that its
+        # command is chosen on the estimate of the tick before, as tick by tick.
+        cut = send_at if first <= send_at <= last else last + 1
+        for k0, k1 in ((first, cut), (cut, last + 1)):
+            if k1 <= k0:
+                continue
+            commands += self._run_ticks(k0, k1, now_ns, send_at)
+            drew |= _next_multiple(k0, self._display_every) < k1
+            viewed |= bool(self._view_every) and _next_multiple(k0, self._view_every) < k1
+        # The poses arrived are fused at the newest tick, whose estimate then
+        # includes them (the ticks before it ran before they had arrived).
+        if inputs.poses:
+            self._fuse(inputs.poses)
+            self.recorder.amend({n: e.x for n, e in self.estimators.items()})
+        ran = self.ticks - first
+        t_s = max(0, self.ticks - 1) * self.dt_s
+        cmd_seq = commands[-1].seq if commands else self._seq - 1
+        frame = self._frame(now_ns, cmd_seq) if drew else None
+        view = self._view_request(self.ticks - 1) if viewed else None
+        finished = self._settled()
+        return TickOutput(
+            tuple(commands), t_s, ran, tuple(events), frame, self._image(inputs), view, finished
+        )
 
     def halt(self, now_ns: int) -> list[CmdVel]:
         """The zero commands that end the run."""
@@ -358,7 +436,20 @@ class OperatorLoop:
         cmd_seq = np.array([r[4] for r in rows], dtype=np.int64)
         return stamps, poses, cmd_seq
 
-    # -- the parts of a tick -------------------------------------------------------
+    # -- the parts of a wake-up -----------------------------------------------------
+
+    def _run_ticks(self, k0: int, k1: int, now_ns: int, send_at: int) -> list[CmdVel]:
+        """Run ticks ``k0`` to ``k1 - 1`` at ``now_ns``: their commands (the one of
+        ``send_at`` sent), then every estimator's predictions in one batch."""
+        sent = [c for k in range(k0, k1) if (c := self._command(k, now_ns, send=k == send_at))]
+        us = np.array([self.timeline.applied(k) for k in range(k0, k1)])
+        estimates = {n: e.predict_batch(us, self.dt_s) for n, e in self.estimators.items()}
+        due = self.start_ns + np.arange(k0, k1, dtype=np.int64) * self._dt_ns
+        self.late_ticks += int(np.count_nonzero(now_ns - due > self._late_ns))
+        self._state_ns = int(due[-1])
+        self.recorder.add(due, us, estimates)
+        self.ticks = k1
+        return sent
 
     def _arrived(self, arrivals: Sequence[Arrival]) -> None:
         for a in arrivals:
@@ -395,18 +486,28 @@ class OperatorLoop:
             return [Event("feedback back", "INFO")]
         return []
 
-    def _command(self, now_ns: int) -> CmdVel:
-        """The command of this tick: the source's, or zero while the robot is gone."""
+    def _command(self, tick: int, now_ns: int, *, send: bool) -> CmdVel | None:
+        """The command of ``tick``: at a command tick the source's (zero while the
+        robot is gone), sent if ``send``; the robot holds the last one sent."""
+        timeline = self.timeline
+        if tick % self._command_every:
+            timeline.sent(tick, -1, 0, self._last_cmd)
+            return None
         source = self.source
         commanding = self._commanding = not self.link.robot_gone and not source.done
-        # Only a closed-loop source steers on a pose (the one its command lands at).
-        closed = commanding and source.name == "waypoints"
-        self._control_pose = self.timeline.landing(self.ctl.x) if closed else self.x0
+        if send:
+            # Only a closed-loop source steers on a pose (the one its command lands at).
+            closed = commanding and source.name == "waypoints"
+            self._control_pose = timeline.landing(self.ctl.x) if closed else self.x0
         v, w = source.next(self._control_pose) if commanding else (0.0, 0.0)
+        if not send:  # a newer command tick is due too: this one is stale
+            self.skipped_commands += 1
+            timeline.sent(tick, -1, 0, self._last_cmd)
+            return None
         cmd = self._next_cmd(now_ns, v, w)
         self._last_cmd = (v, w)
         self.commands.append((v, w))
-        self.timeline.sent(self.ticks, cmd.seq, cmd.stamp_ns, (v, w))
+        timeline.sent(tick, cmd.seq, cmd.stamp_ns, (v, w))
         return cmd
 
     def _next_cmd(self, now_ns: int, linear: float, angular: float) -> CmdVel:
@@ -422,12 +523,13 @@ class OperatorLoop:
         state_ns, rate = self._state_ns, self.cfg.operator.rate_hz
         zs = np.array([(p.x, p.y, p.yaw) for p in poses])
         lags = [max(0, round((state_ns - p.stamp_ns) * 1e-9 * rate)) for p in poses]
-        seqs = [p.seq for p in poses]
+        seqs = [self._identity(p) for p in poses]
         for est in self.estimators.values():
             est.update_batch(zs, lags, seqs)
         link = self.link
-        for p in poses:
-            d = (state_ns - p.stamp_ns) * 1e-9
+        for a in arrivals:
+            p = a.pose
+            d = (a.arrived_ns - p.stamp_ns) * 1e-9  # the realised downlink delay
             link.downlink_s.append(d)
             link.lag_sum += d
             link.lag_n += 1
@@ -436,11 +538,26 @@ class OperatorLoop:
                 link.uplink_s.append(up)
             link.remember(p)
 
+    def _identity(self, p: Pose) -> int:
+        """A pose's identity for the estimators' duplicate check: its session's
+        number and its ``seq`` in one integer. A new session is a restarted
+        robot: counted, told on the display, its loss counted afresh."""
+        number = self._sessions.get(p.sender)
+        if number is None:
+            number = self._session_count
+            self._sessions.put(p.sender, number)
+            self._session_count += 1
+            self.restarts += 1
+            self.link.restart(p)
+            log.warning("the robot restarted (a new session, %s): its poses are fused", p.sender)
+            self._restarted_events.append(Event(f"robot restarted (session {p.sender})"))
+        return (number << SEQ_BITS) | (p.seq & ((1 << SEQ_BITS) - 1))
+
     def _latest_truth(self) -> np.ndarray | None:
         """The newest truth pose (3,) received, if any."""
         return np.array(self.truth[-1][1:4]) if self.truth else None
 
-    def _frame(self, now_ns: int, t_s: float, cmd_seq: int) -> DisplayFrame:
+    def _frame(self, now_ns: int, cmd_seq: int) -> DisplayFrame:
         """The display frame of this tick."""
         link, asekf = self.link, self.asekf
         poses = {n: np.array(e.x) for n, e in self.estimators.items()}
@@ -497,11 +614,11 @@ class OperatorLoop:
             )
         return None
 
-    def _view_request(self) -> ViewRequest | None:
-        """The view to render in this tick, at the view rate; the view error's
+    def _view_request(self, tick: int) -> ViewRequest | None:
+        """The view to render at ``tick`` (a view tick was run); the view error's
         views with it at the view error rate, when the truth is known."""
-        tick, every, asekf = self.ticks, self._view_every, self.asekf
-        if not every or tick % every or asekf is None:
+        every, asekf = self._view_every, self.asekf
+        if asekf is None:
             return None
         truth = self._latest_truth() if self._error_every else None
         triple = truth is not None and tick % self._error_every < every

@@ -12,12 +12,16 @@ what arrives into it and what it returns out. Decisions made here:
 * Commands are published at real-time priority, express (not batched), and
   block rather than drop under congestion: a command is small, and a dropped
   one is a tick the robot drives on the last.
-* The loop ticks on absolute deadlines from the start, on the wall clock the
-  measurement lags come from, and between ticks sleeps on the inbox: a pose is
-  fused as soon as it arrives, so the estimate is at most a fusion away from
-  the newest pose.
-* Ticks the loop could not keep up with (a stalled machine) are handed to the
-  loop to predict (:meth:`OperatorLoop.catch_up`), not dropped, and counted.
+* The loop's ticks are on absolute deadlines from the start, on the wall clock
+  the measurement lags come from. It wakes for the next tick that sends a
+  command or draws (``[operator] command_rate_hz``, ``display_rate_hz``,
+  ``view_rate_hz``) and sleeps on the inbox meanwhile: arriving poses wake it,
+  at most once a ``fuse_interval_s``, and every tick due by then is run in one
+  batch. Waking for every 2 ms step, or for every pose, is what made the loop
+  oversubscribe the machine.
+* Ticks the loop could not keep up with (a stalled machine) are run in the
+  next batch like any other, predicted with the command the robot holds, and
+  counted.
 * Malformed messages are dropped and counted per topic (:class:`BadMessages`);
   valid ones are counted too, in ``metrics.json``.
 """
@@ -229,7 +233,7 @@ class _Station:
         display: Display,
         views: Views | None,
         bad: BadMessages,
-        rate_hz: float,
+        command_rate_hz: float,
     ) -> None:
         self.run_dir = run_dir
         self.inbox = inbox
@@ -239,10 +243,15 @@ class _Station:
         self.bad = bad
         self._cmd_pub = cmd_pub
         self.latencies_ns: deque[int] = deque(maxlen=SAMPLES_KEPT)
-        self.timing = RateLoop(rate_hz)
+        #: The commands' period: the loop's own.
+        self.timing = RateLoop(command_rate_hz)
+        self.wakes = 0
+        self.longest_wake_gap_s = 0.0
+        self._last_wake_ns = 0
 
-    def tick(self, loop: OperatorLoop, now_ns: int) -> TickOutput:
-        """Hand what arrived to one tick of ``loop``; send and draw what it returns."""
+    def advance(self, loop: OperatorLoop, now_ns: int) -> TickOutput:
+        """Hand what arrived to ``loop`` woken at ``now_ns``; send and draw what it
+        returns."""
         inbox, views = self.inbox, self.views
         arrived = inbox.drain()
         inputs = TickInput(
@@ -252,21 +261,19 @@ class _Station:
             predicted_view=views.poll() if views is not None else None,
             presence=self.presence.take_changes(),
         )
-        out = loop.tick(inputs, now_ns)
-        self._fused(arrived)
-        self.send([out.command])
-        self.draw(out)
-        return out
-
-    def fuse(self, loop: OperatorLoop) -> None:
-        """Hand the poses that arrived to ``loop`` to fuse now."""
-        arrived = self.inbox.drain()
-        loop.on_poses(arrived)
-        self._fused(arrived)
-
-    def _fused(self, arrived: Sequence[Arrival]) -> None:
+        out = loop.advance(inputs, now_ns)
         done = time.time_ns()
         self.latencies_ns.extend(done - a.arrived_ns for a in arrived)
+        if out.commands:
+            self.send(out.commands)
+            self.timing.record()
+        self.draw(out)
+        self.wakes += 1
+        if self._last_wake_ns:
+            gap_s = (now_ns - self._last_wake_ns) * 1e-9
+            self.longest_wake_gap_s = max(self.longest_wake_gap_s, gap_s)
+        self._last_wake_ns = now_ns
+        return out
 
     def send(self, commands: Sequence[CmdVel]) -> None:
         """Publish ``commands``."""
@@ -274,7 +281,8 @@ class _Station:
             self._cmd_pub.put(encode_cmd_vel(c))
 
     def draw(self, out: TickOutput) -> None:
-        """Log what a tick draws; at most one image or one piece of a frame a tick."""
+        """Log what a wake-up draws: at most one image, and one piece of a frame
+        for each tick run (none for the tick of an image)."""
         display, t_s = self.display, out.t_s
         for e in out.events:
             display.event(t_s, e.text, e.level)
@@ -283,10 +291,13 @@ class _Station:
             for entity, value in f.scalars:
                 display.scalar(entity, t_s, value)
             display.status(t_s, f.status)
+        pieces = out.ticks
         if (im := out.image) is not None:
             display.image(im.entity, t_s, im.rgb, im.width, im.height)
-        else:
-            display.pump()
+            pieces -= 1
+        for _ in range(pieces):
+            if not display.pump():
+                break
         if (r := out.view_request) is not None and self.views is not None:
             self.views.request(r.step, r.asekf, r.truth, r.delayed)
 
@@ -324,7 +335,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         first = _first_pose(inbox, stop, keys.inp(OPERATOR, "pose"), op.wait_for_robot_s)
         if first is None:
             return None
-        source = make_source(op, cfg.robot, op.dt_s)
+        source = make_source(op, cfg.robot, op.command_dt_s)
         loop = OperatorLoop(cfg, source, first, _sender())
         if op.view_rate_hz > 0:
             views = Views(cfg)
@@ -334,17 +345,23 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             print(f"tp-operator: web viewer at {display.viewer_url}", flush=True)
         if views is not None and not views.wait_started(VIEWS_START_TIMEOUT_S):
             log.warning("views: the renderer is not up; no predicted view until it is")
-        station = _Station(run_dir, inbox, presence, cmd_pub, display, views, bad, op.rate_hz)
+        station = _Station(
+            run_dir, inbox, presence, cmd_pub, display, views, bad, op.command_rate_hz
+        )
         # Poses that arrived while the run was set up are older than its start:
         # counted as received, not fused.
         loop.note_poses(inbox.drain())
         log.info("driving with the %s source", source.name)
-        _run(loop, station, stop)
+        loop.start(time.time_ns())
+        _run(loop, station, stop, op.fuse_interval_s)
         station.send(loop.halt(time.time_ns()))
         for sub in subs:
             sub.undeclare()
         display.close(loop.ticks * loop.dt_s)
-        log.info("loop: %s; %d ticks caught up", station.timing.summary(), station.timing.skipped)
+        log.info(
+            "loop: commands %s; %d wake-ups; %d ticks caught up, %d commands skipped",
+            station.timing.summary(), station.wakes, loop.late_ticks, loop.skipped_commands,
+        )  # fmt: skip
         if stop.is_set():
             log.info("stopped by %s after %d ticks", stop.signal_name or "request", loop.ticks)
         return _finish(loop, station)
@@ -368,27 +385,24 @@ def _first_pose(inbox: Inbox, stop: StopFlag, key: str, wait_s: float) -> Arriva
     return inbox.drain()[-1]
 
 
-def _run(loop: OperatorLoop, station: _Station, stop: StopFlag) -> None:
-    """Tick ``loop`` until it is finished or ``stop`` is set."""
-    dt = loop.dt_s
-    timing, wake = station.timing, station.inbox.wake
-    t0, t0_ns = time.monotonic(), time.time_ns()
+def _run(loop: OperatorLoop, station: _Station, stop: StopFlag, fuse_interval_s: float) -> None:
+    """Wake ``loop`` until it is finished or ``stop`` is set: at the next tick that
+    sends or draws something, and when poses arrive (at most once a
+    ``fuse_interval_s``, so that a burst of poses is fused in one batch)."""
+    wake = station.inbox.wake
+    interval_ns = round(fuse_interval_s * 1e9)
     while not stop.is_set():
-        if station.tick(loop, time.time_ns()).finished:
+        woke_ns = time.time_ns()
+        wake.clear()  # what arrives from here on is drained now or wakes the next
+        if station.advance(loop, woke_ns).finished:
             break
-        # Ticks are on absolute deadlines from the start, on the wall clock the
-        # measurement lags come from; poses are fused as they arrive meanwhile.
-        deadline = t0 + loop.ticks * dt
-        while (remaining := deadline - time.monotonic()) > 0:
+        due_ns = loop.next_due_ns()
+        while (remaining := (due_ns - time.time_ns()) * 1e-9) > 0:
             if wake.wait(remaining):
-                wake.clear()
-                station.fuse(loop)
-        timing.record()
-        behind = int((time.monotonic() - t0) / dt) - loop.ticks
-        if behind > 0:
-            first = loop.ticks
-            loop.catch_up([t0_ns + round(k * dt * 1e9) for k in range(first, first + behind)])
-            timing.skip(behind)
+                hold = (woke_ns + interval_ns - time.time_ns()) * 1e-9
+                if hold > 0:
+                    time.sleep(min(hold, remaining))
+                break
 
 
 def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
@@ -412,16 +426,22 @@ def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
         "ticks": loop.recorder.n,
         "rate_hz": cfg.operator.rate_hz,
         "source": cfg.operator.source,
+        "command_rate_hz": cfg.operator.command_rate_hz,
         "loop": {
+            # The loop's period is the commands': these are of the commands sent.
             "deadline_misses": timing.deadline_misses,
             "period_error_p50_ms": p50,
             "period_error_p99_ms": p99,
             "longest_period_ms": timing.max_period_s * 1e3,
-            "ticks_caught_up": timing.skipped,
+            "ticks_caught_up": loop.late_ticks,
+            "commands_skipped": loop.skipped_commands,
+            "wakes": station.wakes,
+            "longest_wake_gap_ms": station.longest_wake_gap_s * 1e3,
         },
         "faults": {
             "feedback_losses": link.feedback_losses,
             "robot_losses": link.robot_losses,
+            "robot_restarts": loop.restarts,
         },
         "received": dict(station.inbox.received),
         "dropped_messages": station.bad.summary(),

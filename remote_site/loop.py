@@ -189,6 +189,9 @@ class RemoteLoop:
     perf_ns, cpu_s : callable
         The performance counter sections are timed with (ns) and the process's
         CPU time (s).
+    sender : str
+        This run of the robot (its poses carry it: a restarted robot counts
+        ``seq`` from 0 again, under a new one).
     """
 
     def __init__(
@@ -203,8 +206,10 @@ class RemoteLoop:
         camera: FrameCounters | None = None,
         perf_ns: Callable[[], int] = time.perf_counter_ns,
         cpu_s: Callable[[], float] = time.process_time,
+        sender: str = "",
     ) -> None:
         self.sim = sim
+        self.sender = sender
         self.gate = gate
         self.bad = bad
         self._pacing = pacing
@@ -287,10 +292,11 @@ class RemoteLoop:
     def _poses(self, step: int, stamp_ns: int, cmd_seq: int) -> tuple[Pose, Pose]:
         """The true pose and the measured one, with the ``cmd_seq`` applied."""
         x, y, yaw = self.sim.pose()
-        truth = Pose(step, stamp_ns, step, x, y, yaw, cmd_seq)
+        truth = Pose(step, stamp_ns, step, x, y, yaw, cmd_seq, sender=self.sender)
         nx, ny, nyaw = self._pose_noise.next()
         myaw = wrap_angle(yaw + nyaw)
-        return truth, Pose(step, stamp_ns, step, x + nx, y + ny, myaw, cmd_seq, self._cov)
+        pose = Pose(step, stamp_ns, step, x + nx, y + ny, myaw, cmd_seq, self._cov, self.sender)
+        return truth, pose
 
     def _odometry(self, step: int, stamp_ns: int) -> Odometry | None:
         """Integrate the encoders; the odometry message if it is due."""

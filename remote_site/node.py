@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import gc
 import logging
+import os
+import secrets
 import time
 from contextlib import ExitStack
 
@@ -194,7 +196,8 @@ def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int
         # CATCH_UP_S (the steps missed run back to back), so a starved machine
         # does not slow the robot's world down.
         pacing = RateLoop(rc.rate_hz, resync_periods=max(10, round(CATCH_UP_S * rc.rate_hz)))
-        loop = RemoteLoop(cfg.robot, rc, sim, gate, bad, pacing, camera=camera)
+        run_id = f"remote-{os.getpid()}-{secrets.token_hex(4)}"
+        loop = RemoteLoop(cfg.robot, rc, sim, gate, bad, pacing, camera=camera, sender=run_id)
         _run(loop, pacing, sender, stop, sim_time)
         gc.unfreeze()
         for sub in subs:

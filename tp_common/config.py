@@ -446,6 +446,10 @@ class OperatorConfig:
     """The operator site: command rate, command source, display, faults, outputs."""
 
     rate_hz: float
+    #: Commands sent a second (the robot holds the last one in between).
+    command_rate_hz: float
+    #: The loop wakes for arriving poses at most this often (s); 0: for each.
+    fuse_interval_s: float
     display_rate_hz: float
     view_rate_hz: float
     view_error_rate_hz: float
@@ -459,8 +463,11 @@ class OperatorConfig:
     keyboard: KeyboardConfig
 
     def validate(self) -> None:
-        _positive(self, "rate_hz", "display_rate_hz", "wait_for_robot_s", "feedback_timeout_s")
-        _non_negative(self, "settle_s", "view_rate_hz", "view_error_rate_hz")
+        _positive(self, "rate_hz", "command_rate_hz", "display_rate_hz", "wait_for_robot_s",
+                  "feedback_timeout_s")  # fmt: skip
+        _non_negative(self, "settle_s", "view_rate_hz", "view_error_rate_hz", "fuse_interval_s")
+        if self.command_rate_hz > self.rate_hz:
+            raise _FieldError("command_rate_hz", f"must be at most rate_hz ({self.rate_hz:g})")
         if not self.out_dir:
             raise _FieldError("out_dir", "must not be empty")
         if self.source not in COMMAND_SOURCES:
@@ -470,8 +477,18 @@ class OperatorConfig:
 
     @property
     def dt_s(self) -> float:
-        """Operator tick (s)."""
+        """Operator tick (s): the estimators' step."""
         return 1.0 / self.rate_hz
+
+    @property
+    def command_every(self) -> int:
+        """Ticks between two commands sent."""
+        return max(1, round(self.rate_hz / self.command_rate_hz))
+
+    @property
+    def command_dt_s(self) -> float:
+        """Time between two commands sent (s): a whole number of ticks."""
+        return self.command_every * self.dt_s
 
 
 #: Where the pmf mode's delay pmf comes from.

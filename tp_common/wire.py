@@ -105,6 +105,10 @@ class Pose:
         ``seq`` of the last velocity command applied, -1 if none.
     cov:
         Optional 3x3 covariance of (x, y, yaw), 9 floats row-major.
+    sender:
+        The publishing process's session (empty if not given): ``seq`` counts
+        from 0 again when the robot restarts, so a receiver tells poses apart
+        by ``(sender, seq)``.
     """
 
     seq: int
@@ -115,6 +119,7 @@ class Pose:
     yaw: float
     cmd_seq: int = -1
     cov: tuple[float, ...] | None = None
+    sender: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -236,6 +241,8 @@ def encode_pose(p: Pose) -> bytes:
     }
     if p.cov is not None:
         m["cov"] = list(p.cov)
+    if p.sender:
+        m["sender"] = p.sender
     return _pack(m)
 
 
@@ -374,6 +381,7 @@ def decode_pose(payload: bytes) -> Pose:
         yaw=_float(m, "yaw"),
         cmd_seq=cmd_seq,
         cov=cov,
+        sender=_sender(m),
     )
 
 

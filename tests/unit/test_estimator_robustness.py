@@ -103,3 +103,33 @@ def test_an_absurd_finite_measurement_never_reaches_the_state(cfg: RunConfig, na
         assert est.update(np.array(z), 3) is False
     assert est.stats.rejected_nonfinite == 3
     assert _finite(est) and np.all(np.abs(est.x) < 10.0)
+
+
+@pytest.mark.parametrize("name", ESTIMATOR_NAMES)
+def test_a_batch_of_predictions_is_exactly_the_steps_one_at_a_time(
+    cfg: RunConfig, name: str
+) -> None:
+    """``predict_batch`` (the live loop's batches of ticks) gives, bit for bit,
+    the estimates and covariance of ``predict`` row by row, measurements
+    between batches included, and admits commands the same way (an absurd or
+    non-finite one is refused and the last valid one applied)."""
+    one, batch = _all(cfg)[name], _all(cfg)[name]
+    rng = np.random.default_rng(11)
+    us = np.column_stack([rng.uniform(-0.5, 0.5, 400), rng.uniform(-0.5, 0.5, 400)])
+    us[[37, 38, 201]] = [[np.nan, 0.0], [1e9, 0.1], [0.1, np.inf]]
+    zs = np.cumsum(rng.normal(0, 1e-3, (400, 3)), axis=0)
+    start = 0
+    for stop in (1, 8, 9, 60, 61, 150, 250, 400):
+        x_rows = []
+        for u in us[start:stop]:
+            one.predict(u, 0.002)
+            x_rows.append(one.x)
+        xs = batch.predict_batch(us[start:stop], 0.002)
+        np.testing.assert_array_equal(xs, np.array(x_rows))
+        for est in (one, batch):
+            est.update(zs[stop - 1], 5, stop)
+        start = stop
+    np.testing.assert_array_equal(one.x, batch.x)
+    np.testing.assert_array_equal(one.P, batch.P)
+    assert one.stats.as_dict() == batch.stats.as_dict()
+    assert batch.stats.rejected_commands == 3 and batch.stats.predicts == 400

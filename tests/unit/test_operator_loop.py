@@ -118,27 +118,40 @@ class LateRobot:
 
 
 class Harness:
-    """The loop and the robot, ticked together on synthetic time.
+    """The loop and the robot on synthetic time: the loop is woken at every tick
+    (as the node does at most), the robot steps at every tick.
 
-    ``between``: poses are handed over as they arrive between ticks
-    (:meth:`OperatorLoop.on_poses`, as the node does while it waits), not with
-    the tick's inputs.
+    ``between``: poses are handed over as they arrive between ticks (a wake-up
+    for poses only, no tick due), not with the tick's inputs.
     """
 
-    def __init__(self, cfg: RunConfig, *, between: bool = False) -> None:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        *,
+        between: bool = False,
+        wakes: set[int] | None = None,
+        poses_at: set[int] | None = None,
+    ) -> None:
         self.cfg = cfg
+        #: Ticks at which the loop is woken (None: every tick), and at which
+        #: the poses that arrived are handed over (None: at every wake-up).
+        self.wakes = wakes
+        self.poses_at = poses_at
         self.robot = LateRobot(cfg)
-        source = make_source(cfg.operator, cfg.robot, cfg.operator.dt_s)
-        self.loop = OperatorLoop(cfg, source, self.robot.first, SENDER)
+        source = make_source(cfg.operator, cfg.robot, cfg.operator.command_dt_s)
+        self.loop = OperatorLoop(cfg, source, self.robot.first, SENDER, start_ns=T0_NS)
         self.between = between
         self.outputs: list[TickOutput] = []
         #: The true pose at the end of each tick (stamped with the tick's time).
         self.truth: list[np.ndarray] = []
         self._truth_out: list[Pose] = []
+        #: Ticks of wall time so far (the loop's own count lags it in a stall).
+        self.k = 0
 
     @property
     def now_ns(self) -> int:
-        return T0_NS + self.loop.ticks * DT_NS
+        return T0_NS + self.k * DT_NS
 
     def tick(
         self, presence: Sequence[bool] = (), frame: CameraFrame | None = None,
@@ -146,27 +159,32 @@ class Harness:
     ) -> TickOutput:  # fmt: skip
         now = self.now_ns
         robot = self.robot
-        poses = [] if self.between else robot.arrived(now)
+        if self.wakes is not None and self.k not in self.wakes:
+            self.stall(1)  # not woken: the robot steps on
+            return self.outputs[-1]
+        hand = not self.between and (self.poses_at is None or self.k in self.poses_at)
+        poses = robot.arrived(now) if hand else []
         inputs = TickInput(poses, self._truth_out, frame, predicted_view, presence)
-        out = self.loop.tick(inputs, now)
-        robot.send(out.command)
+        out = self.loop.advance(inputs, now)
+        for c in out.commands:
+            robot.send(c)
         self._truth_out = [robot.step(now)]
         self.truth.append(robot.x.copy())
         if self.between:
-            self.loop.on_poses(robot.arrived(now + DT_NS - 1))
+            self.loop.advance(TickInput(robot.arrived(now + DT_NS - 1)), now + DT_NS - 1)
         self.outputs.append(out)
+        self.k += 1
         return out
 
     def run(self, ticks: int) -> list[TickOutput]:
         return [self.tick() for _ in range(ticks)]
 
     def stall(self, ticks: int) -> None:
-        """The operator misses ``ticks`` ticks (the robot steps on) and catches up."""
-        times = [self.now_ns + k * DT_NS for k in range(ticks)]
-        for t in times:
-            self._truth_out += [self.robot.step(t)]
+        """The operator is not woken for ``ticks`` ticks (the robot steps on)."""
+        for _ in range(ticks):
+            self._truth_out += [self.robot.step(self.now_ns)]
             self.truth.append(self.robot.x.copy())
-        self.loop.catch_up(times)
+            self.k += 1
 
     def run_to_end(self, max_ticks: int = 20_000) -> None:
         for _ in range(max_ticks):
@@ -174,15 +192,23 @@ class Harness:
                 return
         raise AssertionError("the loop never finished")
 
-    def commands(self, outs: Sequence[TickOutput] | None = None) -> np.ndarray:
+    def sent(self, outs: Sequence[TickOutput] | None = None) -> list[CmdVel]:
+        """The commands sent in ``outs`` (all so far by default)."""
         outs = self.outputs if outs is None else outs
-        return np.array([(o.command.linear, o.command.angular) for o in outs])
+        return [c for o in outs for c in o.commands]
+
+    def commands(self, outs: Sequence[TickOutput] | None = None) -> np.ndarray:
+        return np.array([(c.linear, c.angular) for c in self.sent(outs)]).reshape(-1, 2)
 
 
 def _path(cfg: RunConfig) -> np.ndarray:
-    """The raster's commands, one per tick."""
-    path = raster_path(cfg.operator.raster, cfg.robot, cfg.operator.dt_s)
+    """The raster's commands, one per command tick."""
+    path = raster_path(cfg.operator.raster, cfg.robot, cfg.operator.command_dt_s)
     return np.array([path.command(i) for i in range(path.ticks)])
+
+
+#: Ticks between commands (the default 50 Hz of a 500 Hz loop).
+EVERY = 10
 
 
 def _frames(outs: Sequence[TickOutput]) -> list[DisplayFrame]:
@@ -240,7 +266,8 @@ def test_poses_handed_over_between_ticks_are_fused_at_once() -> None:
     assert updates >= 1000 - DELAY_TICKS - 2
     arriving = h.robot.arrived(h.now_ns)  # due just before the next tick
     assert len(arriving) == 1
-    h.loop.on_poses(arriving)
+    out = h.loop.advance(TickInput(arriving), h.now_ns - 1)
+    assert out.ticks == 0 and not out.commands
     assert asekf.stats.updates == updates + 1
     assert not np.array_equal(asekf.x, x)
     h.run(1000)
@@ -259,11 +286,13 @@ def test_commands_follow_the_source_then_zero_until_settled_and_halt(whole_run: 
     sent = h.commands()
     np.testing.assert_array_equal(sent[: len(path)], path)
     assert not np.any(sent[len(path) :])
-    # The run ends settle_s after the source is done.
-    assert len(sent) == len(path) + round(cfg.operator.settle_s * cfg.operator.rate_hz)
-    cmds = [o.command for o in h.outputs]
+    # One command a command period; the run ends settle_s after the source is done.
+    assert cfg.operator.command_every == EVERY
+    assert len(sent) == len(path) + round(cfg.operator.settle_s * cfg.operator.command_rate_hz)
+    cmds = h.sent()
     assert [c.seq for c in cmds] == list(range(len(cmds)))
-    assert [c.stamp_ns for c in cmds] == [T0_NS + i * DT_NS for i in range(len(cmds))]
+    assert [c.stamp_ns for c in cmds] == [T0_NS + i * EVERY * DT_NS for i in range(len(cmds))]
+    assert h.loop.skipped_commands == 0 and h.loop.late_ticks == 0
     assert {c.sender for c in cmds} == {SENDER}
     halt = h.loop.halt(h.now_ns)
     assert [c.seq for c in halt] == [len(cmds), len(cmds) + 1, len(cmds) + 2]
@@ -271,24 +300,57 @@ def test_commands_follow_the_source_then_zero_until_settled_and_halt(whole_run: 
 
 
 def test_ticks_caught_up_are_predicted_and_a_scripted_source_moves_on() -> None:
-    """The node stalls for 20 ticks mid-acceleration: the loop predicts them with
-    the command the robot keeps applying (the last one sent), and the raster
-    moves on through them as time does."""
+    """The operator is not woken for 20 ticks mid-acceleration: the next wake-up
+    runs them all in one batch, predicted with the command the robot holds (the
+    last one sent); the raster moves on through them as time does, and only the
+    newest command due is sent."""
     cfg = _config()
     h = Harness(cfg)
     h.run(150)
     h.stall(20)
-    assert h.loop.ticks == 170 and h.loop.recorder.n == 170
+    assert h.loop.ticks == 150
     out = h.tick()
+    assert h.loop.ticks == 171 and h.loop.recorder.n == 171 and out.ticks == 21
     path = _path(cfg)
-    assert not np.array_equal(path[170], path[150])  # accelerating: the ticks differ
-    np.testing.assert_array_equal((out.command.linear, out.command.angular), path[170])
-    assert out.command.seq == 150  # nothing was sent in the ticks caught up
+    assert not np.array_equal(path[17], path[15])  # accelerating: the commands differ
+    assert len(out.commands) == 1
+    np.testing.assert_array_equal((out.commands[0].linear, out.commands[0].angular), path[17])
+    assert out.commands[0].seq == 15  # nothing was sent for ticks 150 and 160
+    assert h.loop.skipped_commands == 2
+    assert h.loop.late_ticks == 10  # ticks 150..159: more than a command period late
     h.run(300)
     # The estimators were driven, tick by tick, by what the robot applied.
     n = h.loop.recorder.n
     np.testing.assert_allclose(h.loop.recorder.applied[:n], h.robot.applied[:n], atol=1e-12)
     assert evaluate(h.loop).metrics["asekf"]["max_mm"] < 3.0
+
+
+def test_a_batch_of_ticks_estimates_exactly_what_one_tick_at_a_time_does() -> None:
+    """Woken only at some ticks (every command and display tick, as the node
+    wakes at least, and at random ones between, as poses arrive), the loop runs
+    the same 500 Hz steps in batches as it does woken at every tick: the same
+    commands, and the same estimate at every tick, the poses being handed over
+    at the same wake-ups."""
+    cfg = _config()
+    rng = np.random.default_rng(5)
+    n = 1500
+    display_every = round(cfg.operator.rate_hz / cfg.operator.display_rate_hz)
+    wakes = {k for k in range(n) if k % EVERY == 0 or k % display_every == 0}
+    wakes |= {int(k) for k in rng.choice(n, 150, replace=False)}
+    every_tick, batched = Harness(cfg, poses_at=wakes), Harness(cfg, wakes=wakes)
+    every_tick.run(n)
+    batched.run(n)
+    assert len(batched.outputs) == len(wakes) < n / 3
+    assert max(o.ticks for o in batched.outputs) >= 9  # batches of many ticks
+    a, b = every_tick.loop.recorder, batched.loop.recorder
+    m = b.n  # up to the last wake-up
+    assert a.n == n and n - EVERY < m <= n
+    assert every_tick.loop.estimators["asekf"].stats.updates > 1000
+    for name in ("measured", "ekf", "asekf"):
+        np.testing.assert_array_equal(a.tracks[name][:m], b.tracks[name][:m])
+    np.testing.assert_array_equal(a.applied[:m], b.applied[:m])
+    np.testing.assert_array_equal(every_tick.commands(), batched.commands())
+    assert [c.stamp_ns for c in every_tick.sent()] == [c.stamp_ns for c in batched.sent()]
 
 
 # -- faults ----------------------------------------------------------------------------
@@ -319,7 +381,7 @@ def test_no_pose_for_the_feedback_timeout_is_feedback_lost_then_back() -> None:
     assert lost[0] * cfg.operator.dt_s == pytest.approx(DELAY_S + timeout_s, abs=0.005)
     p_trace = [float(np.trace(f.cov_xy)) for f in frames if f.cov_xy is not None]
     assert p_trace[-1] > 2.0 * p_trace[0]
-    np.testing.assert_array_equal(h.commands(cut), _path(cfg)[1000:1200])
+    np.testing.assert_array_equal(h.commands(cut), _path(cfg)[100:120])
     # The first pose taken after the cut arrives a delay later.
     assert _events(back, "feedback back") == [DELAY_TICKS]
     assert not _events(back, "feedback lost")
@@ -389,7 +451,7 @@ def test_the_delayed_measurement_shown_is_the_newest_by_stamp_whatever_the_order
     h.run(200)
     newer = Pose(10_001, h.now_ns - DT_NS, 10_001, 1.0, 2.0, 0.5)
     older = Pose(10_000, h.now_ns - 2 * DT_NS, 10_000, -1.0, -2.0, -0.5)
-    h.loop.on_poses([Arrival(newer, h.now_ns), Arrival(older, h.now_ns)])
+    h.loop.advance(TickInput([Arrival(newer, h.now_ns), Arrival(older, h.now_ns)]), h.now_ns - 1)
     frames = _frames(h.run(40))
     assert frames
     for f in frames:

@@ -215,7 +215,8 @@ def test_stats_go_out_once_a_second_with_the_counters(cfg: RunConfig, remote: Re
     assert (first.watchdog_trips, first.bad_messages, first.estop_latched) == (1, 2, False)
     assert (second.watchdog_trips, second.bad_messages, second.estop_latched) == (1, 2, False)
     assert (third.watchdog_trips, third.bad_messages, third.estop_latched) == (1, 2, True)
-    assert first.odom_sent == 500 and third.odom_sent == 1500
+    assert remote.odom_rate_hz == 50.0  # the default
+    assert first.odom_sent == 50 and third.odom_sent == 150
     assert (first.deadline_misses, first.period_p50_ms, first.period_p99_ms) == (3, 0.02, 0.4)
     assert first.cpu_share == pytest.approx(0.25) and third.cpu_share == pytest.approx(0.25)
     assert (first.camera_frames, first.camera_skipped, first.collisions) == (0, 0, 0)
@@ -282,7 +283,7 @@ def test_camera_requests_at_the_camera_rate(cfg: RunConfig, remote: RemoteConfig
     assert [b - a for a, b in itertools.pairwise(times)] == pytest.approx([0.1] * 9)
     stats = outs[-1].stats
     assert stats is not None and (stats.camera_frames, stats.camera_skipped) == (3, 1)
-    assert "tp-remote: sensors: odom 500 messages, camera 3 frames (1 skipped)" in r.loop.report()
+    assert "tp-remote: sensors: odom 50 messages, camera 3 frames (1 skipped)" in r.loop.report()
 
 
 def test_the_noise_is_the_seed_s(cfg: RunConfig, remote: RemoteConfig) -> None:
@@ -300,11 +301,11 @@ def test_the_noise_is_the_seed_s(cfg: RunConfig, remote: RemoteConfig) -> None:
 
 
 def test_the_exit_report(robot: Robot) -> None:
-    robot.run(0.02)
+    robot.run(0.04)
     robot.gate.offer(CmdVel(0, robot.wall_ns, 1e3, 0.0, "x"), robot.now_s, robot.wall_ns)
     assert robot.loop.report() == [
-        "tp-remote: 10 steps; fake pacing; watchdog trips 0; collisions 0",
-        "tp-remote: sensors: odom 10 messages, camera off",
+        "tp-remote: 20 steps; fake pacing; watchdog trips 0; collisions 0",
+        "tp-remote: sensors: odom 2 messages, camera off",
         "tp-remote: dropped commands: {'cmd_vel: absurd speed': 1}",
     ]
 

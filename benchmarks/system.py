@@ -1,0 +1,396 @@
+"""The main job itself, measured: CPU, the operator's timing, braking, drops.
+
+Runs the README's main job exactly as a user does (``tp-launch``, the default
+configuration, from an empty working directory) and reads what the processes
+themselves report:
+
+* CPU per process (channel, remote, operator, and the renderer children the
+  remote and operator start) and in total, children included, over the
+  driving window (from "driving" to "the source is done"; start-up and the
+  exit report are left out) and over the whole run;
+* from the operator's own ``metrics.json``: the longest loop period, ticks
+  caught up, and the pose-to-estimate latency p50, p99 and max;
+* watchdog trips before the source ended (from the remote's log, timed by
+  this script as the lines arrive), and commands dropped by the robot, by
+  reason (its exit report);
+* the channel's release error (its exit report);
+* the channel's zero-delay overhead over a direct hop, with the main job's
+  traffic: two probe processes of this script, one publishing 50 stamped
+  messages a second both through the channel's (zero-delay) uplink and
+  directly, the other receiving both; the overhead is the difference of their
+  percentiles;
+* the AS-EKF's and the EKF's RMSE in that run.
+
+Three runs, in one invocation (the machine is shared and noisy, so the
+baseline is measured beside the result):
+
+1. ``main``: the main job as the README runs it;
+2. ``busy``: the same with one busy-loop process competing for a core;
+3. ``legacy``: the baseline: the same with the rates of before issue 14
+   (commands and odometry at 500 Hz, the operator waking on every pose)
+   (``--no-legacy`` skips it).
+
+Targets (issue 14): the whole loop at most 0.8 core; operator longest period
+at most 30 ms and pose-to-estimate p99 at most 5 ms; no watchdog trip before
+the source is done and no command dropped as out of order; zero-delay channel
+overhead p99 at most 600 µs; with the competitor no watchdog trip and a
+pose-to-estimate p99 at most 20 ms. Results go to
+``benchmarks/results/system.json``.
+
+    python benchmarks/system.py [--no-legacy] [--no-busy]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+# Run from anywhere without this folder shadowing a package.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path.pop(0)
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # for _proc alone
+from _proc import cpu_s, descendants, peer_session
+
+sys.path.pop(0)
+
+import msgpack
+import numpy as np
+
+#: The main job's endpoint (config/default.toml) and robot.
+ENDPOINT = "tcp/127.0.0.1:7447"
+ROBOT = "tp/robot1"
+#: Probe messages a second on each path.
+PROBE_HZ = 50.0
+#: How often the processes' CPU times are sampled (s).
+SAMPLE_S = 0.25
+#: The configuration of before issue 14 (the baseline run).
+LEGACY_TOML = """\
+[operator]
+command_rate_hz = 500.0
+wake = "every_pose"
+[remote]
+odom_rate_hz = 500.0
+"""
+RESULTS = Path(__file__).resolve().parent / "results" / "system.json"
+
+
+def _role(cmdline: list[str], parent_role: str | None) -> str | None:
+    """Which part of the run a process is, from its command line."""
+    joined = " ".join(cmdline)
+    for module, role in (("channel", "channel"), ("remote_site", "remote"), ("operator_site", "operator")):
+        if f"-m {module}" in joined:
+            return role
+    if parent_role in ("remote", "operator"):
+        return f"{parent_role} renderer"
+    return None
+
+
+def _cmdline(pid: int) -> list[str]:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+    except OSError:
+        return []
+
+
+def _ppid(pid: int) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return -1
+
+
+class CpuSampler:
+    """Samples the CPU time of every process below a launcher, by role."""
+
+    def __init__(self, root: int) -> None:
+        self.root = root
+        self.roles: dict[int, str] = {}
+        #: (monotonic time, {pid: cpu s}) samples.
+        self.samples: list[tuple[float, dict[int, float]]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            pids = descendants(self.root)
+            for pid in sorted(pids):
+                if pid not in self.roles:
+                    role = _role(_cmdline(pid), self.roles.get(_ppid(pid)))
+                    if role is not None:
+                        self.roles[pid] = role
+            now = time.monotonic()
+            self.samples.append((now, {p: cpu_s(p) for p in self.roles if p in pids}))
+            self._stop.wait(SAMPLE_S)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _at(self, t: float) -> dict[int, float]:
+        """Each process's CPU time at the last sample before ``t`` (a gone process
+        keeps its last value)."""
+        out: dict[int, float] = {}
+        for ts, vals in self.samples:
+            if ts > t:
+                break
+            out.update(vals)
+        return out
+
+    def cores(self, t0: float, t1: float) -> dict[str, float]:
+        """CPU per role over [t0, t1] (cores: CPU s per wall s)."""
+        a, b = self._at(t0), self._at(t1)
+        wall = max(1e-9, t1 - t0)
+        out: dict[str, float] = {}
+        for pid, role in self.roles.items():
+            out[role] = out.get(role, 0.0) + (b.get(pid, 0.0) - a.get(pid, 0.0)) / wall
+        out["total"] = sum(out.values())
+        return out
+
+
+def probe_sender(go: Any, done: Any) -> None:
+    """Publish stamped probes through the channel's uplink and directly."""
+    s = peer_session(ENDPOINT)
+    via = s.declare_publisher(f"{ROBOT}/operator/out/bench_probe")
+    direct = s.declare_publisher("bench/system/direct")
+    seq = -1
+    while not done.is_set():
+        stamp = time.time_ns()
+        for p in (via, direct):
+            p.put(msgpack.packb({"ver": 1, "seq": seq if go.is_set() else -1, "stamp_ns": stamp}))
+        seq += 1 if go.is_set() else 0
+        time.sleep(1.0 / PROBE_HZ)
+    s.close()
+
+
+def probe_receiver(go: Any, done: Any, out: Any) -> None:
+    """Receive the probes; put {path: [one-way latency s]} on ``out`` at the end."""
+    s = peer_session(ENDPOINT)
+    rows: dict[str, list[float]] = {"via": [], "direct": []}
+
+    def cb(path: str):  # type: ignore[no-untyped-def]
+        def on(sample) -> None:  # type: ignore[no-untyped-def]
+            now = time.time_ns()
+            m = msgpack.unpackb(sample.payload.to_bytes())
+            if m["seq"] >= 0:
+                rows[path].append((now - m["stamp_ns"]) * 1e-9)
+
+        return on
+
+    subs = [
+        s.declare_subscriber(f"{ROBOT}/remote/in/bench_probe", cb("via")),
+        s.declare_subscriber("bench/system/direct", cb("direct")),
+    ]
+    done.wait()
+    time.sleep(0.2)
+    for sub in subs:
+        sub.undeclare()
+    out.put(rows)
+    s.close()
+
+
+def _busy() -> None:  # pragma: no cover - a competitor, killed from outside
+    while True:
+        pass
+
+
+def _tp_launch() -> list[str]:
+    exe = Path(sys.executable).with_name("tp-launch")
+    if exe.exists():
+        return [str(exe)]
+    found = shutil.which("tp-launch")
+    if found is None:
+        raise SystemExit("tp-launch not found: install the project (pip install -e .)")
+    return [found]
+
+
+def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> dict[str, Any]:
+    """One main job; what it measured."""
+    workdir.mkdir(parents=True)
+    argv = _tp_launch()
+    if extra_toml is not None:
+        (workdir / "run.toml").write_text(extra_toml)
+        argv += ["--config", "run.toml"]
+    ctx = mp.get_context("spawn")
+    competitor = ctx.Process(target=_busy, daemon=True) if busy else None
+    if competitor is not None:
+        competitor.start()
+    go, done = ctx.Event(), ctx.Event()
+    q: Any = ctx.Queue()
+    t_start = time.monotonic()
+    proc = subprocess.Popen(
+        argv, cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
+    )
+    sampler = CpuSampler(proc.pid)
+    probes = [
+        ctx.Process(target=probe_receiver, args=(go, done, q)),
+        ctx.Process(target=probe_sender, args=(go, done)),
+    ]
+    lines: list[tuple[float, str]] = []
+    t_drive = t_done = None
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        now = time.monotonic()
+        lines.append((now, line.rstrip("\n")))
+        if t_drive is None and "driving with the" in line:
+            t_drive = now
+            for p in probes:
+                p.start()
+            go.set()
+        if t_done is None and "source is done" in line:
+            t_done = now
+            done.set()
+    rc = proc.wait()
+    t_end = time.monotonic()
+    sampler.stop()
+    done.set()
+    probe_rows = q.get(timeout=30) if t_drive is not None else {"via": [], "direct": []}
+    for p in probes:
+        if p.is_alive() or p.exitcode is None:
+            p.join(10)
+    if competitor is not None:
+        competitor.kill()
+        competitor.join()
+    text = "\n".join(line for _, line in lines)
+    if rc != 0 or t_drive is None or t_done is None:
+        print(text[-4000:], file=sys.stderr)
+        raise SystemExit(f"{name}: the main job failed (exit {rc})")
+    return _measure(name, workdir, lines, sampler, probe_rows, (t_start, t_drive, t_done, t_end))
+
+
+def _pct(x: list[float] | np.ndarray, q: float) -> float:
+    return float(np.percentile(np.asarray(x), q)) if len(x) else float("nan")
+
+
+def _measure(
+    name: str,
+    workdir: Path,
+    lines: list[tuple[float, str]],
+    sampler: CpuSampler,
+    probe: dict[str, list[float]],
+    times: tuple[float, float, float, float],
+) -> dict[str, Any]:
+    t_start, t_drive, t_done, t_end = times
+    text = "\n".join(line for _, line in lines)
+    m = re.search(r"^metrics:\s+(\S+)", text, re.M)
+    if m is None:
+        raise SystemExit(f"{name}: no metrics.json in the output")
+    metrics = json.loads((workdir / m.group(1)).read_text())
+    trips_before = sum(1 for t, line in lines if "watchdog: no valid command" in line and t < t_done)
+    dropped: dict[str, int] = {}
+    d = re.search(r"tp-remote: dropped commands: (\{.*\})", text)
+    if d is not None:
+        dropped = json.loads(d.group(1).replace("'", '"'))
+    release = {
+        g[0]: {"p50_us": float(g[1]), "p99_us": float(g[2])}
+        for g in re.findall(r"tp-channel: (\w+): .*release error p50 (\d+) µs p99 (\d+) µs", text)
+    }
+    via, direct = np.array(probe["via"]), np.array(probe["direct"])
+    overhead = {
+        "probes": [len(via), len(direct)],
+        "direct_p50_us": _pct(direct, 50) * 1e6,
+        "direct_p99_us": _pct(direct, 99) * 1e6,
+        "channel_p50_us": _pct(via, 50) * 1e6,
+        "channel_p99_us": _pct(via, 99) * 1e6,
+    }
+    overhead["overhead_p50_us"] = overhead["channel_p50_us"] - overhead["direct_p50_us"]
+    overhead["overhead_p99_us"] = overhead["channel_p99_us"] - overhead["direct_p99_us"]
+    rmse = {k: v.get("rmse_mm") for k, v in metrics["metrics"].items()}
+    return {
+        "name": name,
+        "cpu_driving_cores": sampler.cores(t_drive + 2.0, t_done),
+        "cpu_whole_run_cores": sampler.cores(t_start, t_end),
+        "driving_s": t_done - t_drive,
+        "operator": {
+            "longest_period_ms": metrics["loop"]["longest_period_ms"],
+            "ticks_caught_up": metrics["loop"]["ticks_caught_up"],
+            "pose_to_estimate_ms": metrics["pose_to_estimate_latency_ms"],
+        },
+        "watchdog_trips_before_done": trips_before,
+        "commands_dropped": dropped,
+        "channel_release_error": release,
+        "channel_overhead": overhead,
+        "rmse_mm": rmse,
+    }
+
+
+def _fmt(r: dict[str, Any], base: dict[str, Any] | None) -> str:
+    cpu = r["cpu_driving_cores"]
+    op = r["operator"]
+    lat = op["pose_to_estimate_ms"]
+    ov = r["channel_overhead"]
+    rel = r["channel_release_error"]
+
+    def ratio(path: tuple[str, ...]) -> str:
+        if base is None:
+            return ""
+        a: Any = r
+        b: Any = base
+        for k in path:
+            a, b = a[k], b[k]
+        return f"  ({a / b:.2f}x {base['name']})" if b else ""
+
+    roles = ", ".join(f"{k} {v:.2f}" for k, v in sorted(cpu.items()) if k != "total")
+    lines = [
+        f"== {r['name']} ({r['driving_s']:.0f} s driving)",
+        f"CPU while driving: total {cpu['total']:.2f} cores{ratio(('cpu_driving_cores', 'total'))}"
+        f" [{roles}]; whole run {r['cpu_whole_run_cores']['total']:.2f}",
+        f"operator: longest period {op['longest_period_ms']:.1f} ms"
+        f"{ratio(('operator', 'longest_period_ms'))}, ticks caught up {op['ticks_caught_up']}",
+        f"pose-to-estimate: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms"
+        f"{ratio(('operator', 'pose_to_estimate_ms', 'p99'))}, max {lat['max']:.1f} ms"
+        f" ({lat['n']} poses)",
+        f"watchdog trips before the source was done: {r['watchdog_trips_before_done']}; "
+        f"commands dropped: {r['commands_dropped'] or 'none'}",
+        "channel release error: "
+        + ", ".join(f"{k} p50 {v['p50_us']:.0f} µs p99 {v['p99_us']:.0f} µs" for k, v in rel.items()),
+        f"channel zero-delay overhead over a direct hop: p50 {ov['overhead_p50_us']:.0f} µs, "
+        f"p99 {ov['overhead_p99_us']:.0f} µs (direct p50 {ov['direct_p50_us']:.0f} µs p99 "
+        f"{ov['direct_p99_us']:.0f} µs; {ov['probes'][0]} probes)",
+        "RMSE: " + ", ".join(f"{k} {v:.2f} mm" for k, v in r["rmse_mm"].items() if v is not None),
+    ]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--no-legacy", action="store_true", help="skip the baseline run")
+    parser.add_argument("--no-busy", action="store_true", help="skip the run with a competitor")
+    args = parser.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="tp-system-"))
+    print(f"machine: {os.cpu_count()} CPUs; runs in {tmp}", flush=True)
+    plan = [("main", None, False)]
+    if not args.no_busy:
+        plan.append(("busy", None, True))
+    if not args.no_legacy:
+        plan.append(("legacy", LEGACY_TOML, False))
+    results: dict[str, dict[str, Any]] = {}
+    for name, toml, busy in plan:
+        results[name] = run_once(name, tmp / name, toml, busy)
+        base = results.get("legacy") if name != "legacy" else None
+        print(_fmt(results[name], base), flush=True)
+    if "legacy" in results:
+        print("\n(ratios against legacy, measured in this invocation)")
+        for name in results:
+            if name != "legacy":
+                print(_fmt(results[name], results["legacy"]), flush=True)
+    RESULTS.parent.mkdir(exist_ok=True)
+    from tp_common import jsonio
+
+    RESULTS.write_text(jsonio.dumps(results, indent=2))
+    print(f"results: {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
