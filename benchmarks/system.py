@@ -88,7 +88,11 @@ RESULTS = Path(__file__).resolve().parent / "results" / "system.json"
 def _role(cmdline: list[str], parent_role: str | None) -> str | None:
     """Which part of the run a process is, from its command line."""
     joined = " ".join(cmdline)
-    for module, role in (("channel", "channel"), ("remote_site", "remote"), ("operator_site", "operator")):
+    for module, role in (
+        ("channel", "channel"),
+        ("remote_site", "remote"),
+        ("operator_site", "operator"),
+    ):
         if f"-m {module}" in joined:
             return role
     if parent_role in ("remote", "operator"):
@@ -287,7 +291,9 @@ def _measure(
     if m is None:
         raise SystemExit(f"{name}: no metrics.json in the output")
     metrics = json.loads((workdir / m.group(1)).read_text())
-    trips_before = sum(1 for t, line in lines if "watchdog: no valid command" in line and t < t_done)
+    trips_before = sum(
+        1 for t, line in lines if "watchdog: no valid command" in line and t < t_done
+    )
     dropped: dict[str, int] = {}
     d = re.search(r"tp-remote: dropped commands: (\{.*\})", text)
     if d is not None:
@@ -354,7 +360,9 @@ def _fmt(r: dict[str, Any], base: dict[str, Any] | None) -> str:
         f"watchdog trips before the source was done: {r['watchdog_trips_before_done']}; "
         f"commands dropped: {r['commands_dropped'] or 'none'}",
         "channel release error: "
-        + ", ".join(f"{k} p50 {v['p50_us']:.0f} µs p99 {v['p99_us']:.0f} µs" for k, v in rel.items()),
+        + ", ".join(
+            f"{k} p50 {v['p50_us']:.0f} µs p99 {v['p99_us']:.0f} µs" for k, v in rel.items()
+        ),
         f"channel zero-delay overhead over a direct hop: p50 {ov['overhead_p50_us']:.0f} µs, "
         f"p99 {ov['overhead_p99_us']:.0f} µs (direct p50 {ov['direct_p50_us']:.0f} µs p99 "
         f"{ov['direct_p99_us']:.0f} µs; {ov['probes'][0]} probes)",

@@ -196,7 +196,9 @@ class Recorder:
             grown[: len(tr)] = tr
             self.tracks[n] = grown
 
-    def add(self, tick_ns: np.ndarray, applied: np.ndarray, estimates: dict[str, np.ndarray]) -> None:
+    def add(
+        self, tick_ns: np.ndarray, applied: np.ndarray, estimates: dict[str, np.ndarray]
+    ) -> None:
         """Record a batch of ticks: their times (k,), the commands applied (k, 2)
         and each estimator's estimates (k, 3)."""
         k = len(tick_ns)

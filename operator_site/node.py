@@ -28,6 +28,7 @@ what arrives into it and what it returns out. Decisions made here:
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -352,8 +353,14 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         # counted as received, not fused.
         loop.note_poses(inbox.drain())
         log.info("driving with the %s source", source.name)
+        # What was built so far lives for the whole run: out of the collector's
+        # reach, full collections (tens of ms with rerun and pybullet loaded)
+        # stay short inside the loop, as in the remote.
+        gc.collect()
+        gc.freeze()
         loop.start(time.time_ns())
         _run(loop, station, stop, op.fuse_interval_s)
+        gc.unfreeze()
         station.send(loop.halt(time.time_ns()))
         for sub in subs:
             sub.undeclare()

@@ -219,3 +219,37 @@ def test_one_channel_serves_many_robots_each_with_its_own_keys_models_and_counte
     for r in robots:
         assert f"tp-channel: {r} downlink: received 500, forwarded 500, lost 0" in out
         assert f"tp-channel: {r} uplink: received 500, forwarded 500, lost 0" in out
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.001, 0.02])
+def test_a_constant_delay_is_fifo_through_the_real_channel(
+    tmp_path: Path, endpoint: str, procs: list[subprocess.Popen[str]], delay_s: float
+) -> None:
+    """With the default ``reorder = true`` every message gets its own delay; a
+    constant one gives release times in arrival order, so nothing may overtake:
+    5,000 messages at 1 kHz, then 5,000 back to back (the channel's receiving
+    thread and its release thread both forward: the old race that dropped
+    commands as out of order) arrive complete and in order."""
+    channel = _channel(tmp_path, endpoint, f'model = "constant"\nmean_s = {delay_s}')
+    procs.append(channel)
+    session = zenoh_client(endpoint)
+    try:
+        rx = Receiver(session, "tp/robot1/operator/in/pose")
+        pub = session.declare_publisher("tp/robot1/remote/out/pose")
+        deadline = time.monotonic() + 20
+        while not rx.seqs:  # warm-up: the path through the channel is up
+            assert time.monotonic() < deadline, "the channel never forwarded"
+            pub.put(msgpack.packb({"ver": 1, "seq": 0, "stamp_ns": time.time_ns()}))
+            time.sleep(0.05)
+        time.sleep(0.2)
+        with rx._lock:
+            rx.seqs.clear()
+        _publish(session, "tp/robot1/remote/out/pose", 5000, 1000.0)
+        for seq in range(5000, 10000):
+            pub.put(msgpack.packb({"ver": 1, "seq": seq, "stamp_ns": time.time_ns()}))
+        time.sleep(delay_s + 1.0)
+        with rx._lock:
+            seqs = list(rx.seqs)
+    finally:
+        session.close()
+    assert seqs == list(range(10000))

@@ -220,7 +220,7 @@ def test_faults_feedback_lost_and_robot_gone(
         t_gone = log.wait_for("the robot is gone", t_kill, 5)
         time.sleep(1.0)
         zero_window = probe.commands_between(t_gone + 0.01, time.monotonic())
-        assert len(zero_window) > 200
+        assert len(zero_window) > 40  # 1 s of commands at 50 Hz, still sent
         assert all(v == 0.0 and w == 0.0 for v, w in zero_window)
         # It comes back (a fresh robot at the origin) and the path resumes.
         remote2 = start("remote_site", "--config", cfg)

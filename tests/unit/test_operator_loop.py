@@ -71,6 +71,8 @@ class LateRobot:
             math.sqrt(cfg.remote.yaw_noise_var_rad2)
         ]
         self.x = np.zeros(3)
+        #: The robot's session (a restart starts a new one, and seq from 0).
+        self.session = "remote-a"
         self._commands: deque[CmdVel] = deque()
         self._target = CmdVel(-1, 0, 0.0, 0.0)
         self.drop_downlink = False
@@ -78,14 +80,24 @@ class LateRobot:
         self.applied: list[tuple[float, float]] = []
         #: The pose the operator first hears (before the start), then those on the link.
         stamp0 = T0_NS - DELAY_NS - DT_NS
-        self.first = Arrival(Pose(0, stamp0, 0, 0.0, 0.0, 0.0), stamp0 + DELAY_NS)
+        at_rest = Pose(0, stamp0, 0, 0.0, 0.0, 0.0, sender=self.session)
+        self.first = Arrival(at_rest, stamp0 + DELAY_NS)
         self._seq = DELAY_TICKS
         self._downlink = deque(
-            Arrival(Pose(s, stamp0 + s * DT_NS, s, 0.0, 0.0, 0.0), stamp0 + s * DT_NS + DELAY_NS)
+            Arrival(
+                dataclasses.replace(at_rest, seq=s, stamp_ns=stamp0 + s * DT_NS, step=s),
+                stamp0 + s * DT_NS + DELAY_NS,
+            )
             for s in range(1, DELAY_TICKS + 1)
         )
         #: Arrival time (ns) of the newest pose delivered.
         self.last_arrival_ns = self.first.arrived_ns
+
+    def restart(self) -> None:
+        """The robot's process restarts where it stands: a new session, whose
+        poses count ``seq`` from 0 again."""
+        self.session = "remote-b"
+        self._seq = 0
 
     def arrived(self, by_ns: int) -> list[Arrival]:
         """The poses that reached the operator by ``by_ns``."""
@@ -111,7 +123,7 @@ class LateRobot:
         seq, applied = self._seq, self._target.seq
         x, y, yaw = (float(v) for v in self.x + self._rng.normal(0.0, self._sd))
         if not self.drop_downlink:
-            pose = Pose(seq, now_ns, seq, x, y, yaw, applied)
+            pose = Pose(seq, now_ns, seq, x, y, yaw, applied, sender=self.session)
             self._downlink.append(Arrival(pose, now_ns + DELAY_NS))
         x, y, yaw = (float(v) for v in self.x)
         return Pose(seq, now_ns, seq, x, y, yaw, applied)
@@ -351,6 +363,27 @@ def test_a_batch_of_ticks_estimates_exactly_what_one_tick_at_a_time_does() -> No
     np.testing.assert_array_equal(a.applied[:m], b.applied[:m])
     np.testing.assert_array_equal(every_tick.commands(), batched.commands())
     assert [c.stamp_ns for c in every_tick.sent()] == [c.stamp_ns for c in batched.sent()]
+
+
+def test_a_restarted_robot_is_fused_at_once_not_taken_for_duplicates() -> None:
+    """The robot's process restarts (its poses count seq from 0 again, under a
+    new session): every pose of the new session is fused at once, none is taken
+    for a duplicate of the old session's, the display says so once, and the
+    estimate keeps tracking."""
+    cfg = _config()
+    h = Harness(cfg)
+    h.run(1000)
+    asekf = h.loop.estimators["asekf"]
+    updates = asekf.stats.updates
+    h.robot.restart()
+    outs = h.run(1000)
+    # Every pose taken since the restart that has arrived (all but a delay's).
+    assert asekf.stats.updates - updates >= 1000 - 1
+    assert asekf.stats.duplicates == 0
+    assert h.loop.estimators["ekf"].stats.duplicates == 0
+    assert h.loop.restarts == 1
+    assert len(_events(outs, "robot restarted")) == 1
+    assert evaluate(h.loop).metrics["asekf"]["rmse_mm"] < 3.0
 
 
 # -- faults ----------------------------------------------------------------------------
