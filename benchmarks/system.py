@@ -78,7 +78,7 @@ SAMPLE_S = 0.25
 LEGACY_TOML = """\
 [operator]
 command_rate_hz = 500.0
-wake = "every_pose"
+fuse_interval_s = 0.0
 [remote]
 odom_rate_hz = 500.0
 """

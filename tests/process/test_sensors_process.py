@@ -98,9 +98,10 @@ def test_remote_process_publishes_its_sensors(tmp_path: Path, endpoint: str, pro
     odoms = [decode_odom(b) for b in probe.payloads["odom"]]
     frames = [decode_camera(b) for b in probe.payloads["camera"]]
     stats = msgpack.unpackb(probe.payloads["stats"][-1])
-    # About a second of running: odometry every step, a camera frame every 50.
-    assert len(odoms) > 300 and len(frames) >= 5
-    assert 30 < len(odoms) / len(frames) < 80
+    # About a second of running: odometry every 10 steps (the default 50 Hz),
+    # a camera frame every 50.
+    assert len(odoms) > 30 and len(frames) >= 5
+    assert 3 < len(odoms) / len(frames) < 8
     assert all(np.diff([o.seq for o in odoms]) > 0)
     assert (frames[0].width, frames[0].height) == (160, 120)
     assert np.frombuffer(frames[-1].data, np.uint8).std() > 20
