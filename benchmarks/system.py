@@ -86,7 +86,10 @@ RESULTS = Path(__file__).resolve().parent / "results" / "system.json"
 
 
 def _role(cmdline: list[str], parent_role: str | None) -> str | None:
-    """Which part of the run a process is, from its command line."""
+    """Which part of the run a process is: a child of a site is its renderer;
+    else from its command line."""
+    if parent_role in ("remote", "operator"):
+        return f"{parent_role} renderer"
     joined = " ".join(cmdline)
     for module, role in (
         ("channel", "channel"),
@@ -95,8 +98,6 @@ def _role(cmdline: list[str], parent_role: str | None) -> str | None:
     ):
         if f"-m {module}" in joined:
             return role
-    if parent_role in ("remote", "operator"):
-        return f"{parent_role} renderer"
     return None
 
 
