@@ -37,7 +37,10 @@ overhead p99 at most 600 µs; with the competitor no watchdog trip and a
 pose-to-estimate p99 at most 20 ms. Results go to
 ``benchmarks/results/system.json``.
 
-    python benchmarks/system.py [--no-legacy] [--no-busy]
+    python benchmarks/system.py [--no-legacy] [--no-busy] [--config FILE]
+
+``--config FILE`` runs ``main`` and ``busy`` with that file (merged over the
+default, as ``tp-launch --config`` does): what a configuration costs.
 """
 
 from __future__ import annotations
@@ -376,12 +379,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--no-legacy", action="store_true", help="skip the baseline run")
     parser.add_argument("--no-busy", action="store_true", help="skip the run with a competitor")
+    parser.add_argument("--config", metavar="FILE", help="a run configuration for main and busy")
     args = parser.parse_args()
+    mine = Path(args.config).read_text() if args.config else None
     tmp = Path(tempfile.mkdtemp(prefix="tp-system-"))
     print(f"machine: {os.cpu_count()} CPUs; runs in {tmp}", flush=True)
-    plan = [("main", None, False)]
+    plan: list[tuple[str, str | None, bool]] = [("main", mine, False)]
     if not args.no_busy:
-        plan.append(("busy", None, True))
+        plan.append(("busy", mine, True))
     if not args.no_legacy:
         plan.append(("legacy", LEGACY_TOML, False))
     results: dict[str, dict[str, Any]] = {}

@@ -212,6 +212,11 @@ class EstimatorBase:
         self._predict(ua, dt_s)
         self.stats.predicts += 1
 
+    @property
+    def x(self) -> np.ndarray:  # pragma: no cover - abstract
+        """Current state estimate (3,)."""
+        raise NotImplementedError
+
     def predict_batch(self, us: np.ndarray, dt_s: float) -> np.ndarray:
         """Advance ``len(us)`` ticks, one a row of ``us`` (k, 2), in one call (a
         loop that wakes less often than it ticks runs the ticks due at once);
