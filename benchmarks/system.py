@@ -19,6 +19,9 @@ themselves report:
   messages a second both through the channel's (zero-delay) uplink and
   directly, the other receiving both; the overhead is the difference of their
   percentiles;
+* the machine's own stalls: a process sleeping 1 ms again and again at the
+  highest priority it may take (nice -20 as root); its longest oversleep is a
+  stall no process of the run could have avoided;
 * the AS-EKF's and the EKF's RMSE in that run.
 
 Three runs, in one invocation (the machine is shared and noisy, so the
@@ -208,6 +211,28 @@ def probe_receiver(go: Any, done: Any, out: Any) -> None:
     s.close()
 
 
+def stall_detector(done: Any, out: Any) -> None:
+    """The machine's own stalls: sleep 1 ms again and again at the highest
+    priority this user may take, and put the oversleeps (s) beyond 5 ms, with
+    the longest, on ``out``. A gap here is one no process of the run could
+    avoid (the VM or the kernel held every thread back)."""
+    try:
+        os.nice(-20)
+    except OSError:
+        pass
+    last = time.monotonic()
+    worst, gaps = 0.0, []
+    while not done.is_set():
+        time.sleep(0.001)
+        now = time.monotonic()
+        gap, last = now - last, now
+        worst = max(worst, gap)
+        if gap > 0.005:
+            gaps.append(gap)
+    out.put({"longest_gap_ms": worst * 1e3, "gaps_over_5ms": len(gaps),
+             "gaps_over_20ms": sum(1 for g in gaps if g > 0.02)})  # fmt: skip
+
+
 def _busy() -> None:  # pragma: no cover - a competitor, killed from outside
     while True:
         pass
@@ -236,6 +261,8 @@ def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> di
         competitor.start()
     go, done = ctx.Event(), ctx.Event()
     q: Any = ctx.Queue()
+    stalls_q: Any = ctx.Queue()
+    detector = ctx.Process(target=stall_detector, args=(done, stalls_q), daemon=True)
     t_start = time.monotonic()
     proc = subprocess.Popen(
         argv, cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
@@ -253,7 +280,7 @@ def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> di
         lines.append((now, line.rstrip("\n")))
         if t_drive is None and "driving with the" in line:
             t_drive = now
-            for p in probes:
+            for p in (*probes, detector):
                 p.start()
             go.set()
         if t_done is None and "source is done" in line:
@@ -264,6 +291,7 @@ def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> di
     sampler.stop()
     done.set()
     probe_rows = q.get(timeout=30) if t_drive is not None else {"via": [], "direct": []}
+    stalls = stalls_q.get(timeout=30) if t_drive is not None else {}
     for p in probes:
         if p.is_alive() or p.exitcode is None:
             p.join(10)
@@ -274,7 +302,9 @@ def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> di
     if rc != 0 or t_drive is None or t_done is None:
         print(text[-4000:], file=sys.stderr)
         raise SystemExit(f"{name}: the main job failed (exit {rc})")
-    return _measure(name, workdir, lines, sampler, probe_rows, (t_start, t_drive, t_done, t_end))
+    result = _measure(name, workdir, lines, sampler, probe_rows, (t_start, t_drive, t_done, t_end))
+    result["machine_stalls"] = stalls
+    return result
 
 
 def _pct(x: list[float] | np.ndarray, q: float) -> float:
@@ -307,7 +337,7 @@ def _measure(
         for g in re.findall(r"tp-channel: (\w+): .*release error p50 (\d+) µs p99 (\d+) µs", text)
     }
     via, direct = np.array(probe["via"]), np.array(probe["direct"])
-    overhead = {
+    overhead: dict[str, Any] = {
         "probes": [len(via), len(direct)],
         "direct_p50_us": _pct(direct, 50) * 1e6,
         "direct_p99_us": _pct(direct, 99) * 1e6,
@@ -358,6 +388,10 @@ def _fmt(r: dict[str, Any], base: dict[str, Any] | None) -> str:
         f" [{roles}]; whole run {r['cpu_whole_run_cores']['total']:.2f}",
         f"operator: longest period {op['longest_period_ms']:.1f} ms"
         f"{ratio(('operator', 'longest_period_ms'))}, ticks caught up {op['ticks_caught_up']}",
+        f"the machine's own stalls (a 1 ms sleeper at top priority): longest "
+        f"{r['machine_stalls'].get('longest_gap_ms', float('nan')):.1f} ms, "
+        f"{r['machine_stalls'].get('gaps_over_5ms', 0)} over 5 ms, "
+        f"{r['machine_stalls'].get('gaps_over_20ms', 0)} over 20 ms",
         f"pose-to-estimate: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms"
         f"{ratio(('operator', 'pose_to_estimate_ms', 'p99'))}, max {lat['max']:.1f} ms"
         f" ({lat['n']} poses)",
