@@ -67,7 +67,9 @@ _WIRE = rr.components.FillMode.MajorWireframe
 PLOT_PERIOD_S = 0.5
 #: A path gets a new point when the pose has moved this far (m, L1).
 PATH_STEP_M = 0.005
-#: The heading arrows and the people are logged every this many frames.
+#: The heading arrows, the people and one of the paths are logged every this
+#: many frames (the paths are trails: each is redrawn every few tenths of a
+#: second; the robots themselves move every frame).
 SLOW_EVERY = 3
 #: Scale of the covariance ellipse (standard deviations).
 ELLIPSE_SIGMA = 3.0
@@ -249,9 +251,9 @@ class Display:
             pieces.append(lambda: self._log_ellipse(t_s, poses["asekf"], cov_xy))
         if slow and people_xy is not None and len(people_xy):
             pieces.append(lambda: self._log_people(t_s, people_xy))
-        if self._paths:
+        if slow and self._paths:
             names = list(self._paths)
-            name = names[self._frames % len(names)]
+            name = names[(self._frames // SLOW_EVERY) % len(names)]
             pieces.append(lambda: self._log_path(t_s, name))
         if t_s - self._last_plot_t >= PLOT_PERIOD_S:
             self._last_plot_t = t_s
@@ -331,9 +333,20 @@ class Display:
         unit = np.stack([np.cos(_ELLIPSE_T), np.sin(_ELLIPSE_T)])
         pts = (vecs @ (radii[:, None] * unit)).T + pose[:2]
         strip = np.column_stack([pts, np.full(len(pts), 0.02)])
-        self._rec.set_time("time", duration=t_s)
-        self._rec.log("world/covariance", rr.LineStrips3D([strip], colors=[COLORS["asekf"]],
-                      radii=[0.004]))  # fmt: skip
+        self._strip("world/covariance", t_s, strip, COLORS["asekf"], 0.004)
+
+    def _strip(
+        self, entity: str, t_s: float, strip: np.ndarray, color: tuple[int, int, int], radius: float
+    ) -> None:
+        """Log a line strip; its colour and radius once, static (each costs rerun
+        as much as the geometry, every frame)."""
+        rec = self._rec
+        if entity not in self._drawn:
+            self._drawn.add(entity)
+            style = rr.LineStrips3D.from_fields(colors=[color], radii=[radius])
+            rec.log(entity, style, static=True)
+        rec.set_time("time", duration=t_s)
+        rec.log(entity, rr.LineStrips3D.from_fields(strips=[strip]))
 
     def _log_people(self, t_s: float, people_xy: np.ndarray) -> None:
         pts = np.column_stack([people_xy, np.full(len(people_xy), 0.9)])
@@ -355,9 +368,7 @@ class Display:
         pts = self._paths[n]
         if len(pts) >= 2:
             strip = np.column_stack([np.asarray(pts), np.full(len(pts), 0.01)])
-            self._rec.set_time("time", duration=t_s)
-            self._rec.log(f"world/paths/{n}", rr.LineStrips3D([strip],
-                          colors=[COLORS.get(n, (200, 200, 200))], radii=[0.006]))  # fmt: skip
+            self._strip(f"world/paths/{n}", t_s, strip, COLORS.get(n, (200, 200, 200)), 0.006)
 
     def close(self, t_s: float) -> None:
         """Log what is pending, the final paths and plots, and finish the file."""
