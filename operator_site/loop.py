@@ -559,6 +559,16 @@ class OperatorLoop:
         """The newest truth pose (3,) received, if any."""
         return np.array(self.truth[-1][1:4]) if self.truth else None
 
+    def _at_latest_truth(self, name: str) -> np.ndarray:
+        """Estimator ``name``'s estimate (3,) for the time of the newest truth
+        received (the truth comes in batches, up to a batch old): the one it
+        recorded at that tick, else (the truth is of no tick run) its current one."""
+        rec = self.recorder
+        i = round((self.truth[-1][0] - self.start_ns) / self._dt_ns) if self.truth else -1
+        if 0 <= i < rec.n:
+            return np.array(rec.tracks[name][i])
+        return np.array(self.estimators[name].x)
+
     def _frame(self, now_ns: int, cmd_seq: int) -> DisplayFrame:
         """The display frame of this tick."""
         link, asekf = self.link, self.asekf
@@ -568,8 +578,8 @@ class OperatorLoop:
         truth = self._latest_truth()
         if truth is not None:
             poses["truth"] = truth
-            for n in self.track_names:
-                e = float(np.hypot(*(poses[n][:2] - truth[:2]))) * 1e3
+            for n in self.track_names:  # each estimate against the truth of its time
+                e = float(np.hypot(*(self._at_latest_truth(n)[:2] - truth[:2]))) * 1e3
                 scalars.append((f"errors/{n}", e))
         if asekf is not None:
             landing = self.timeline.landing(asekf.x)
@@ -623,9 +633,12 @@ class OperatorLoop:
         if asekf is None:
             return None
         truth = self._latest_truth() if self._error_every else None
-        triple = truth is not None and tick % self._error_every < every
-        delayed = np.array(self.link.newest_pose) if triple else None
-        return ViewRequest(tick, np.array(asekf.x), truth if triple else None, delayed)
+        if truth is None or tick % self._error_every >= every:
+            return ViewRequest(tick, np.array(asekf.x), None, None)
+        # The view error's three views are of one instant, the newest truth's:
+        # the AS-EKF's estimate for it, and the newest delayed pose then.
+        delayed = np.array(self.link.newest_pose)
+        return ViewRequest(tick, self._at_latest_truth("asekf"), truth, delayed)
 
     def _settled(self) -> bool:
         """Whether the source is done and the run has settled since."""

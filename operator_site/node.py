@@ -64,6 +64,7 @@ from tp_common.wire import (
     WireError,
     decode_camera,
     decode_pose,
+    decode_truth,
     encode_cmd_vel,
 )
 
@@ -113,15 +114,16 @@ class Inbox:
         self.wake.set()
 
     def on_truth(self, sample: zenoh.Sample) -> None:
-        """Subscriber callback of the ground truth."""
+        """Subscriber callback of the ground truth (a batch of poses a message;
+        ``received["truth"]`` counts the poses)."""
         try:
-            p = decode_pose(sample.payload.to_bytes())
+            batch = decode_truth(sample.payload.to_bytes())
         except WireError as exc:
             self._bad.drop("truth", exc.reason)
             return
         with self._lock:
-            self.truth.append(p)
-            self.received["truth"] += 1
+            self.truth.extend(batch)
+            self.received["truth"] += len(batch)
 
     def on_camera(self, sample: zenoh.Sample) -> None:
         """Subscriber callback of the delayed camera frames: the newest is kept."""

@@ -133,6 +133,9 @@ class Outbox:
     ----------
     truth, pose:
         The true pose and the measured (noisy) one, every step.
+    truth_batch:
+        The true poses of the steps since the last batch, oldest first, at the
+        steps a truth message is due (``[remote] truth_rate_hz``).
     odom:
         Wheel odometry, at the steps it is due.
     collisions:
@@ -149,6 +152,7 @@ class Outbox:
     collisions: tuple[Collision, ...] = ()
     stats: RemoteStats | None = None
     frame: FrameRequest | None = None
+    truth_batch: tuple[Pose, ...] = ()
 
 
 def make_sim(robot: RobotConfig, remote: RemoteConfig) -> RobotSim:
@@ -232,6 +236,8 @@ class RemoteLoop:
         )
         self.collisions = CollisionCounter(max(1, round(COLLISION_QUIET_S / self._dt_s)))
         self._odom_due = Schedule(remote.rate_hz, remote.odom_rate_hz).due
+        self._truth_due = Schedule(remote.rate_hz, remote.truth_rate_hz).due
+        self._truths: list[Pose] = []
         self._contacts_due = Schedule(remote.rate_hz, COLLISION_CHECK_HZ).due
         self._camera_due = Schedule(remote.rate_hz, remote.camera_rate_hz).due
         self._stats_every = max(1, round(remote.rate_hz))
@@ -287,7 +293,11 @@ class RemoteLoop:
         totals["camera"] += t5 - t4
         totals["stats"] += t6 - t5
         self.timer.steps += 1
-        return Outbox(truth, pose, odom, collisions, stats, frame)
+        self._truths.append(truth)
+        batch: tuple[Pose, ...] = ()
+        if self._truth_due(step):
+            batch, self._truths = tuple(self._truths), []
+        return Outbox(truth, pose, odom, collisions, stats, frame, batch)
 
     def _poses(self, step: int, stamp_ns: int, cmd_seq: int) -> tuple[Pose, Pose]:
         """The true pose and the measured one, with the ``cmd_seq`` applied."""

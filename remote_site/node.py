@@ -44,6 +44,7 @@ from tp_common.wire import (
     encode_odom,
     encode_pose,
     encode_remote_stats,
+    encode_truth,
 )
 
 log = logging.getLogger("tp-remote")
@@ -119,7 +120,8 @@ class Sender:
         """Send one step's messages, adding the time of each section to ``totals_ns``."""
         clock = self._clock
         t0 = clock()
-        self._truth.put(encode_pose(out.truth))
+        if out.truth_batch:
+            self._truth.put(encode_truth(out.truth_batch))
         self._pose.put(encode_pose(out.pose))
         t1 = clock()
         if out.odom is not None:

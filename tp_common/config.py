@@ -24,7 +24,7 @@ from typing import Any
 
 from tp_common.model.delays import DELAY_MODELS, TRACE_MODES, DelayModel, make_delay
 from tp_common.model.loss import LOSS_MODELS, LossModel, make_loss
-from tp_common.wire import MAX_PAYLOAD_BYTES
+from tp_common.wire import MAX_PAYLOAD_BYTES, MAX_TRUTH_BATCH
 
 
 class ConfigError(ValueError):
@@ -247,6 +247,8 @@ class RemoteConfig:
     wheelbase_scale: float
     wheel_slip_std: float
     odom_rate_hz: float
+    #: Truth messages a second; each carries every step's truth since the last.
+    truth_rate_hz: float
     camera_rate_hz: float
     camera_width_px: int
     camera_height_px: int
@@ -260,7 +262,11 @@ class RemoteConfig:
         if self.plant not in PLANT_PROFILES:
             raise _FieldError("plant", f"must be one of {', '.join(PLANT_PROFILES)}")
         _positive(self, "rate_hz", "watchdog_timeout_s", "wheel_diameter_ratio", "wheelbase_scale",
-                  "camera_width_px", "camera_height_px")  # fmt: skip
+                  "camera_width_px", "camera_height_px", "truth_rate_hz")  # fmt: skip
+        if self.truth_rate_hz > self.rate_hz:
+            raise _FieldError("truth_rate_hz", f"must be at most rate_hz ({self.rate_hz:g})")
+        if self.rate_hz / self.truth_rate_hz > MAX_TRUTH_BATCH:
+            raise _FieldError("truth_rate_hz", f"a batch would exceed {MAX_TRUTH_BATCH} steps")
         _non_negative(self, "max_command_age_s")
         _non_negative(self, "pose_noise_var_m2", "yaw_noise_var_rad2", "wheel_slip_std",
                       "odom_rate_hz", "camera_rate_hz")  # fmt: skip

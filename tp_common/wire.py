@@ -14,7 +14,7 @@ import math
 import threading
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -25,6 +25,8 @@ WIRE_VERSION = 1
 
 #: Largest payload a decoder looks at (bytes); larger ones are refused unread.
 MAX_PAYLOAD_BYTES = 1 << 20
+#: Most poses one truth message carries.
+MAX_TRUTH_BATCH = 1000
 #: Longest ``sender`` id of a command or e-stop (characters).
 MAX_SENDER_CHARS = 128
 
@@ -229,6 +231,10 @@ def _pack(obj: dict[str, Any]) -> bytes:
 
 def encode_pose(p: Pose) -> bytes:
     """Encode a :class:`Pose` as a v1 msgpack map."""
+    return _pack(_pose_map(p))
+
+
+def _pose_map(p: Pose) -> dict[str, Any]:
     m: dict[str, Any] = {
         "ver": WIRE_VERSION,
         "seq": p.seq,
@@ -243,7 +249,7 @@ def encode_pose(p: Pose) -> bytes:
         m["cov"] = list(p.cov)
     if p.sender:
         m["sender"] = p.sender
-    return _pack(m)
+    return m
 
 
 def encode_cmd_vel(c: CmdVel) -> bytes:
@@ -357,7 +363,10 @@ def decode_pose(payload: bytes) -> Pose:
     WireError
         If the payload is not a finite, complete v1 pose.
     """
-    m = _unpack(payload)
+    return _pose_from_map(_unpack(payload))
+
+
+def _pose_from_map(m: dict[str, Any]) -> Pose:
     seq, stamp = _header(m)
     cmd_seq = m.get("cmd_seq", -1)
     if type(cmd_seq) is not int:
@@ -383,6 +392,51 @@ def decode_pose(payload: bytes) -> Pose:
         cov=cov,
         sender=_sender(m),
     )
+
+
+def encode_truth(batch: Sequence[Pose]) -> bytes:
+    """Encode ground-truth poses, oldest first, as one v1 truth message: the
+    newest is the message's own pose fields (what :func:`decode_pose` reads),
+    the others are rows of ``earlier``."""
+    if not batch or len(batch) > MAX_TRUTH_BATCH:
+        raise ValueError(f"a truth batch holds 1 to {MAX_TRUTH_BATCH} poses, not {len(batch)}")
+    *rest, newest = batch
+    m = _pose_map(newest)
+    if rest:
+        m["earlier"] = [[p.seq, p.stamp_ns, p.step, p.x, p.y, p.yaw, p.cmd_seq] for p in rest]
+    return _pack(m)
+
+
+def decode_truth(payload: bytes) -> list[Pose]:
+    """Decode and validate a truth message: every pose it carries, oldest first
+    (a message without ``earlier`` is one pose).
+
+    Raises
+    ------
+    WireError
+        If the payload is not a valid v1 pose, or a row of ``earlier`` is not
+        ``[seq, stamp_ns, step, x, y, yaw, cmd_seq]`` of finite numbers.
+    """
+    m = _unpack(payload)
+    newest = _pose_from_map(m)
+    rows = m.get("earlier")
+    if rows is None:
+        return [newest]
+    if not isinstance(rows, list) or len(rows) >= MAX_TRUTH_BATCH:
+        raise WireError("bad earlier")
+    out = []
+    for row in rows:
+        if not isinstance(row, list) or len(row) != 7:
+            raise WireError("bad earlier row")
+        seq, stamp, step, x, y, yaw, cmd_seq = row
+        if not all(type(v) is int for v in (seq, stamp, step, cmd_seq)) or seq < 0 or stamp < 0:
+            raise WireError("bad earlier row")
+        if not all(type(v) in (int, float) and math.isfinite(v) for v in (x, y, yaw)):
+            raise WireError("bad earlier row")
+        out.append(Pose(seq, stamp, step, float(x), float(y), float(yaw), cmd_seq,
+                        sender=newest.sender))  # fmt: skip
+    out.append(newest)
+    return out
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,7 +18,7 @@ from conftest import start, write_config, zenoh_client
 from test_operator_process import LineWatcher, _query_channel
 
 from tp_common.config import load_config
-from tp_common.wire import Pose, decode_pose
+from tp_common.wire import Pose, decode_truth
 
 #: The robot's watchdog (default config) and its braking from the path's speed:
 #: the driver's deceleration ramp, and then its wheels' speed loops settling
@@ -59,9 +59,10 @@ class TruthProbe:
         self._sub = session.declare_subscriber("tp/robot1/truth", self._on)
 
     def _on(self, s: zenoh.Sample) -> None:
-        p = decode_pose(s.payload.to_bytes())
+        batch = decode_truth(s.payload.to_bytes())  # every step's, in batches
+        now = time.monotonic()
         with self._lock:
-            self.rows.append((time.monotonic(), p))
+            self.rows.extend((now, p) for p in batch)
 
     def stopped_at(self, after: float, still_s: float = 0.1) -> float | None:
         """The first time after ``after`` from which the robot moved less than

@@ -17,7 +17,15 @@ import pytest
 import zenoh
 from conftest import start, write_config, zenoh_client
 
-from tp_common.wire import CmdVel, EStop, Pose, decode_pose, encode_cmd_vel, encode_estop
+from tp_common.wire import (
+    CmdVel,
+    EStop,
+    Pose,
+    decode_pose,
+    decode_truth,
+    encode_cmd_vel,
+    encode_estop,
+)
 
 DELAY_S = 0.1
 
@@ -64,9 +72,9 @@ class PoseProbe:
             self.ages_s.append((time.time_ns() - p.stamp_ns) * 1e-9)
 
     def _on_truth(self, s: zenoh.Sample) -> None:
-        p = decode_pose(s.payload.to_bytes())
+        batch = decode_truth(s.payload.to_bytes())  # every step's, in batches
         with self._lock:
-            self.truth.append(p)
+            self.truth.extend(batch)
 
     def wait_for(self, n: int, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s

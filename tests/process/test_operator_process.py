@@ -21,7 +21,7 @@ from conftest import start, write_config, zenoh_client
 from test_operator_loopback import _entities
 
 from estimator import motion
-from tp_common.wire import Pose, decode_cmd_vel, decode_pose
+from tp_common.wire import Pose, decode_cmd_vel, decode_truth
 
 #: Every entity of the blueprint a raster run logs.
 DISPLAY_ENTITIES = [
@@ -124,10 +124,11 @@ class CommandProbe:
             self.cmds.append((time.monotonic(), c.linear, c.angular))
 
     def _on_truth(self, s: zenoh.Sample) -> None:
-        p = decode_pose(s.payload.to_bytes())
+        batch = decode_truth(s.payload.to_bytes())  # every step's, in batches
+        now = time.monotonic()
         with self._lock:
-            self.truth.append(p)
-            self.truth_t.append(time.monotonic())
+            self.truth.extend(batch)
+            self.truth_t.extend(now for _ in batch)
 
     def truth_since(self, t0: float) -> list[Pose]:
         with self._lock:

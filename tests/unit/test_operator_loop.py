@@ -469,9 +469,11 @@ def test_display_frames_at_the_display_rate_with_every_pose_the_display_draws() 
     i = drawn[-1]
     np.testing.assert_allclose(f.poses["truth"], h.truth[i - 1])
     assert np.hypot(*(f.poses["measured"][:2] - h.truth[i - DELAY_TICKS][:2])) < 0.01
-    # The errors plotted are each estimate's distance to the truth.
+    # The errors plotted are each estimate's distance to the truth of its time
+    # (the newest truth is of the tick before: its estimate then).
     for name in ("measured", "ekf", "asekf"):
-        expected = np.hypot(*(f.poses[name][:2] - f.poses["truth"][:2])) * 1e3
+        then = h.loop.recorder.tracks[name][i - 1]
+        expected = np.hypot(*(then[:2] - f.poses["truth"][:2])) * 1e3
         assert scalars[f"errors/{name}"] == pytest.approx(expected)
 
 
@@ -519,5 +521,8 @@ def test_views_are_asked_for_at_the_view_rate_with_the_view_error_views_at_its_r
     assert r.truth is not None and r.delayed is not None
     np.testing.assert_allclose(r.truth, h.truth[249])  # the newest truth then
     assert np.hypot(*(r.delayed[:2] - h.truth[250 - DELAY_TICKS][:2])) < 0.01
-    np.testing.assert_array_equal(r.asekf, h.loop.recorder.tracks["asekf"][250])
+    # Three views of one instant, the truth's: the AS-EKF's estimate for it.
+    np.testing.assert_array_equal(r.asekf, h.loop.recorder.tracks["asekf"][249])
+    plain = asked[300]  # no view error: the view from the estimate now
+    np.testing.assert_array_equal(plain.asekf, h.loop.recorder.tracks["asekf"][300])
     assert [o.view_request for o in Harness(_config(view_rate_hz=0.0)).run(300)] == [None] * 300

@@ -166,6 +166,13 @@ def test_pose_and_truth_go_out_every_step_with_the_applied_cmd_seq(robot: Robot)
         # Motion-capture noise: about 2 mm.
         assert math.hypot(out.pose.x - out.truth.x, out.pose.y - out.truth.y) < 0.015
     assert {o.truth.cmd_seq for o in idle} == {-1}
+    # The truth goes out in batches at truth_rate_hz, each with every step since
+    # the last: all of them, once, in order.
+    every = round(rc.rate_hz / rc.truth_rate_hz)
+    batches = [(i, o.truth_batch) for i, o in enumerate(idle + outs) if o.truth_batch]
+    assert [i + 1 for i, _ in batches] == list(range(every, len(idle + outs) + 1, every))
+    sent = [p for _, b in batches for p in b]
+    assert sent == [o.truth for o in (idle + outs)[: len(sent)]]
     # A command offered before a step is the one that step applies, until the next.
     assert [o.pose.cmd_seq for o in outs] == [i // CMD_EVERY for i in range(len(outs))]
 

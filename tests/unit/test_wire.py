@@ -15,8 +15,10 @@ from tp_common.wire import (
     WireError,
     decode_cmd_vel,
     decode_pose,
+    decode_truth,
     encode_cmd_vel,
     encode_pose,
+    encode_truth,
 )
 
 
@@ -25,6 +27,38 @@ def test_pose_round_trip() -> None:
     assert decode_pose(encode_pose(p)) == p
     m = msgpack.unpackb(encode_pose(p))
     assert m["ver"] == 1 and m["cmd_seq"] == 5 and len(m["cov"]) == 9
+
+
+def test_truth_batches_round_trip_and_read_as_their_newest_pose() -> None:
+    """A truth message carries a batch of poses; a reader that knows only poses
+    (``decode_pose``) reads its newest."""
+    batch = [Pose(s, 1000 + s, s, 0.1 * s, -0.2 * s, 0.01 * s, s // 3, sender="remote-1")
+             for s in range(1, 11)]  # fmt: skip
+    payload = encode_truth(batch)
+    assert decode_truth(payload) == batch
+    assert decode_pose(payload) == batch[-1]
+    assert decode_truth(encode_pose(batch[0])) == [batch[0]]  # one pose, as before
+    with pytest.raises(ValueError):
+        encode_truth([])
+
+
+@pytest.mark.parametrize(
+    "earlier",
+    [
+        "rows",
+        [[1, 2, 3, 0.0, 0.0]],  # short row
+        [[1, 2, 3, 0.0, 0.0, float("nan"), -1]],
+        [[-1, 2, 3, 0.0, 0.0, 0.0, -1]],
+        [[1, 2, 3, "x", 0.0, 0.0, -1]],
+        [[1, 2, 3.5, 0.0, 0.0, 0.0, -1]],
+        [[1, 2, 3, 0.0, 0.0, 0.0, -1]] * 1000,  # more than a batch may hold
+    ],
+)
+def test_a_malformed_truth_batch_is_refused(earlier: object) -> None:
+    m = msgpack.unpackb(encode_pose(Pose(5, 10, 5, 0.0, 0.0, 0.0)))
+    m["earlier"] = earlier
+    with pytest.raises(WireError):
+        decode_truth(msgpack.packb(m))
 
 
 def test_cmd_round_trip_and_minimal_foreign_client() -> None:
