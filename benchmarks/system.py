@@ -292,13 +292,16 @@ def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> di
     done.set()
     probe_rows = q.get(timeout=30) if t_drive is not None else {"via": [], "direct": []}
     stalls = stalls_q.get(timeout=30) if t_drive is not None else {}
-    for p in probes:
-        if p.is_alive() or p.exitcode is None:
+    for p in (*probes, detector):
+        if p.pid is not None:  # started (the job reached "driving")
             p.join(10)
     if competitor is not None:
         competitor.kill()
         competitor.join()
     text = "\n".join(line for _, line in lines)
+    (workdir / "launch.log").write_text(
+        "".join(f"{t - t_start:9.3f} {line}\n" for t, line in lines)
+    )  # what the run printed, timed from its start
     if rc != 0 or t_drive is None or t_done is None:
         print(text[-4000:], file=sys.stderr)
         raise SystemExit(f"{name}: the main job failed (exit {rc})")
