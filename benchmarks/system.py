@@ -17,8 +17,9 @@ themselves report:
 * the channel's zero-delay overhead over a direct hop, with the main job's
   traffic: two probe processes of this script, one publishing 50 stamped
   messages a second both through the channel's (zero-delay) uplink and
-  directly, the other receiving both; the overhead is the difference of their
-  percentiles;
+  directly, the other receiving both; the overhead is each probe's
+  difference between the two paths (and, for comparison, the difference of
+  the two paths' percentiles);
 * the machine's own stalls: a process sleeping 1 ms again and again at the
   highest priority it may take (nice -20 as root); its longest oversleep is a
   stall no process of the run could have avoided;
@@ -186,16 +187,16 @@ def probe_sender(go: Any, done: Any) -> None:
 
 
 def probe_receiver(go: Any, done: Any, out: Any) -> None:
-    """Receive the probes; put {path: [one-way latency s]} on ``out`` at the end."""
+    """Receive the probes; put {path: [(seq, one-way latency s)]} on ``out`` at the end."""
     s = peer_session(ENDPOINT)
-    rows: dict[str, list[float]] = {"via": [], "direct": []}
+    rows: dict[str, list[tuple[int, float]]] = {"via": [], "direct": []}
 
     def cb(path: str):  # type: ignore[no-untyped-def]
         def on(sample) -> None:  # type: ignore[no-untyped-def]
             now = time.time_ns()
             m = msgpack.unpackb(sample.payload.to_bytes())
             if m["seq"] >= 0:
-                rows[path].append((now - m["stamp_ns"]) * 1e-9)
+                rows[path].append((m["seq"], (now - m["stamp_ns"]) * 1e-9))
 
         return on
 
@@ -339,9 +340,16 @@ def _measure(
         g[0]: {"p50_us": float(g[1]), "p99_us": float(g[2])}
         for g in re.findall(r"tp-channel: (\w+): .*release error p50 (\d+) µs p99 (\d+) µs", text)
     }
-    via, direct = np.array(probe["via"]), np.array(probe["direct"])
+    # Each probe went both ways at one instant: the overhead of each is its own
+    # difference (what both paths suffered alike, a stalled receiver, cancels).
+    via_by_seq, direct_by_seq = dict(probe["via"]), dict(probe["direct"])
+    both = sorted(via_by_seq.keys() & direct_by_seq.keys())
+    paired = np.array([via_by_seq[k] - direct_by_seq[k] for k in both])
+    via, direct = np.array(list(via_by_seq.values())), np.array(list(direct_by_seq.values()))
     overhead: dict[str, Any] = {
         "probes": [len(via), len(direct)],
+        "paired_p50_us": _pct(paired, 50) * 1e6,
+        "paired_p99_us": _pct(paired, 99) * 1e6,
         "direct_p50_us": _pct(direct, 50) * 1e6,
         "direct_p99_us": _pct(direct, 99) * 1e6,
         "channel_p50_us": _pct(via, 50) * 1e6,
@@ -404,9 +412,11 @@ def _fmt(r: dict[str, Any], base: dict[str, Any] | None) -> str:
         + ", ".join(
             f"{k} p50 {v['p50_us']:.0f} µs p99 {v['p99_us']:.0f} µs" for k, v in rel.items()
         ),
-        f"channel zero-delay overhead over a direct hop: p50 {ov['overhead_p50_us']:.0f} µs, "
-        f"p99 {ov['overhead_p99_us']:.0f} µs (direct p50 {ov['direct_p50_us']:.0f} µs p99 "
-        f"{ov['direct_p99_us']:.0f} µs; {ov['probes'][0]} probes)",
+        f"channel zero-delay overhead over a direct hop, probe by probe: p50 "
+        f"{ov['paired_p50_us']:.0f} µs, p99 {ov['paired_p99_us']:.0f} µs (difference of the "
+        f"percentiles: p50 {ov['overhead_p50_us']:.0f} µs, p99 {ov['overhead_p99_us']:.0f} µs; "
+        f"direct p50 {ov['direct_p50_us']:.0f} µs p99 {ov['direct_p99_us']:.0f} µs; "
+        f"{ov['probes'][0]} probes)",
         "RMSE: " + ", ".join(f"{k} {v:.2f} mm" for k, v in r["rmse_mm"].items() if v is not None),
     ]
     return "\n".join(lines)
