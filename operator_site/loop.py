@@ -416,8 +416,7 @@ class OperatorLoop:
             self.recorder.amend({n: e.x for n, e in self.estimators.items()})
         ran = self.ticks - first
         t_s = max(0, self.ticks - 1) * self.dt_s
-        cmd_seq = commands[-1].seq if commands else self._seq - 1
-        frame = self._frame(now_ns, cmd_seq) if drew else None
+        frame = self._frame(now_ns) if drew else None
         view = self._view_request(self.ticks - 1) if viewed else None
         finished = self._settled()
         return TickOutput(
@@ -569,7 +568,7 @@ class OperatorLoop:
             return np.array(rec.tracks[name][i])
         return np.array(self.estimators[name].x)
 
-    def _frame(self, now_ns: int, cmd_seq: int) -> DisplayFrame:
+    def _frame(self, now_ns: int) -> DisplayFrame:
         """The display frame of this tick."""
         link, asekf = self.link, self.asekf
         poses = {n: np.array(e.x) for n, e in self.estimators.items()}
@@ -582,9 +581,12 @@ class OperatorLoop:
                 e = float(np.hypot(*(self._at_latest_truth(n)[:2] - truth[:2]))) * 1e3
                 scalars.append((f"errors/{n}", e))
         if asekf is not None:
-            landing = self.timeline.landing(asekf.x)
+            # Where the next command lands (sent at the next command tick; the
+            # robot holds the last one until then).
+            ahead = _next_multiple(self.ticks, self._command_every) - (self.ticks - 1)
+            landing = self.timeline.landing(asekf.x, ahead)
             poses["landing"] = landing
-            self.landings.append((cmd_seq, float(landing[0]), float(landing[1])))
+            self.landings.append((self._seq, float(landing[0]), float(landing[1])))
         sim_now = link.newest_step * self.cfg.remote.dt_s + (now_ns - link.newest_stamp) * 1e-9
         people_xy = np.array([pp.at(sim_now) for pp in self.people]) if self.people else None
         cov = np.array(asekf.P[:2, :2]) if asekf is not None else None

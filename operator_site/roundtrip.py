@@ -119,8 +119,9 @@ class CommandTimeline:
         return d
 
     def _target(self, tick: int) -> tuple[float, float]:
-        """The command the robot aims at in ``tick``: the one sent a delay earlier."""
-        src = tick - self._delay_ticks
+        """The command the robot aims at in ``tick``: the one sent a delay earlier
+        (for a tick not run yet, the last one sent holds)."""
+        src = min(tick - self._delay_ticks, self.tick)
         if src < 0 or src < self.tick - HISTORY_TICKS + 1:
             return 0.0, 0.0
         v, w = self._cmds[src % HISTORY_TICKS]
@@ -131,15 +132,16 @@ class CommandTimeline:
         tick, in order, after :meth:`sent` of that tick)."""
         return np.array(self._limiter.step(*self._target(tick), self._dt))
 
-    def landing(self, x_now: np.ndarray) -> np.ndarray:
-        """Where the command sent in the current tick takes effect: ``x_now`` (the
-        estimate at the end of the current tick) rolled forward through the
-        commands still in flight, to the start of the tick in which the robot
-        first applies this one."""
+    def landing(self, x_now: np.ndarray, ahead_ticks: int = 0) -> np.ndarray:
+        """Where the command sent ``ahead_ticks`` after the current tick takes
+        effect (0: the one sent in it): ``x_now`` (the estimate at the end of the
+        current tick) rolled forward through the commands still in flight, and
+        the last one held until then, to the start of the tick in which the
+        robot first applies that command."""
         limiter = copy.copy(self._limiter)
         us = [limiter.step(*self._target(self.tick + k), self._dt)
-              for k in range(1, self._delay_ticks)]  # fmt: skip
-        return motion.roll_forward(x_now, np.array(us), self._dt)
+              for k in range(1, self._delay_ticks + ahead_ticks)]  # fmt: skip
+        return motion.roll_forward(x_now, np.array(us).reshape(-1, 2), self._dt)
 
 
 __all__ = ["CommandTimeline"]

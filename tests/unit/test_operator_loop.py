@@ -257,7 +257,8 @@ def test_asekf_tracks_the_robot_through_the_delay_where_the_ekf_lags_behind(
     assert ekf > 10.0, ev.metrics  # the lag is visible without compensation
     assert asekf < 0.2 * ekf, ev.metrics
     assert asekf < 3.0, ev.metrics
-    assert ev.landing_rmse_mm < 5.0, ev.landing_rmse_mm
+    # The landing pose is of the next command, sent at the next command tick.
+    assert ev.landing_rmse_mm < 1.5, ev.landing_rmse_mm
     # The uplink delay the loop learns from the cmd_seq echoes is the link's.
     assert h.loop.timeline.delay_ticks == DELAY_TICKS
     assert np.median(h.loop.link.downlink_s) == pytest.approx(DELAY_S, abs=1e-9)
