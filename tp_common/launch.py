@@ -11,8 +11,10 @@ import argparse
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
+from typing import IO
 
 from tp_common.cli import EXIT_USAGE, add_common_args, common_argv, load_run_config
 from tp_common.config import ConfigError
@@ -21,6 +23,20 @@ from tp_common.config import ConfigError
 PROCESSES = (("channel", "channel"), ("remote", "remote_site"), ("operator", "operator_site"))
 #: How long a process may take to stop after SIGINT before it is killed (s).
 STOP_TIMEOUT_S = 10.0
+#: How long the channel may take to come up before the run is given up (s).
+CHANNEL_START_TIMEOUT_S = 60.0
+#: What the channel logs once its session is open and it forwards.
+CHANNEL_READY = b" forwarding "
+
+
+def _relay(stream: IO[bytes], ready: threading.Event) -> None:
+    """Copy the channel's stderr to ours, line by line; set ``ready`` at the line
+    that says it forwards."""
+    for line in iter(stream.readline, b""):
+        if not ready.is_set() and b"tp-channel" in line and CHANNEL_READY in line:
+            ready.set()
+        sys.stderr.buffer.write(line)
+        sys.stderr.buffer.flush()
 
 
 def _stop(
@@ -31,6 +47,23 @@ def _stop(
         if p.poll() is None and name not in signalled:
             signalled.add(name)
             p.send_signal(sig)
+
+
+def _channel_up(channel: subprocess.Popen[bytes], signalled: set[str]) -> bool:
+    """Wait until the channel forwards; False if it ended first, the launcher
+    was asked to stop, or it took longer than :data:`CHANNEL_START_TIMEOUT_S`
+    (then it is stopped)."""
+    ready = threading.Event()
+    assert channel.stderr is not None
+    threading.Thread(target=_relay, args=(channel.stderr, ready), daemon=True).start()
+    deadline = time.monotonic() + CHANNEL_START_TIMEOUT_S
+    while not ready.wait(0.05):
+        if channel.poll() is not None or signalled:
+            return False
+        if time.monotonic() > deadline:
+            channel.send_signal(signal.SIGINT)
+            return False
+    return True
 
 
 def launch(argv_common: list[str], viewer: str) -> int:
@@ -45,11 +78,24 @@ def launch(argv_common: list[str], viewer: str) -> int:
         signal.signal(sig, forward)
     for name, module in PROCESSES:
         extra = ["--viewer", viewer] if name == "operator" else []
+        first = name == "channel"
         # Each child in its own session: a Ctrl-C reaches them once, from here.
         procs[name] = subprocess.Popen(
-            [sys.executable, "-m", module, *argv_common, *extra], start_new_session=True
+            [sys.executable, "-m", module, *argv_common, *extra],
+            start_new_session=True,
+            stderr=subprocess.PIPE if first else None,
         )
-        time.sleep(0.3 if name == "channel" else 0.0)
+        if first and not _channel_up(procs[name], signalled):
+            # Without their own channel the robot and the operator would join
+            # whatever else listens there (another run's channel: its robot).
+            code = procs[name].wait()
+            print(
+                f"tp-launch: the channel did not come up (exit code {code}); "
+                "the robot and the operator were not started",
+                file=sys.stderr,
+                flush=True,
+            )
+            return code if code and code > 0 else 1
     # The run ends when the operator has finished, or when anything ends early.
     while all(p.poll() is None for p in procs.values()):
         time.sleep(0.05)
