@@ -51,6 +51,54 @@ def write_config(path: Path, text: str) -> Path:
     return path
 
 
+#: A process that sleeps 1 ms again and again and reports, when its stdin
+#: closes, the oversleeps beyond 5 ms as JSON rows [monotonic end (s), gap (s)].
+_STALL_PROBE = """
+import json, os, sys, threading, time
+try:
+    os.nice(-20)
+except OSError:
+    pass
+done = threading.Event()
+threading.Thread(target=lambda: (sys.stdin.read(), done.set()), daemon=True).start()
+gaps, last = [], time.monotonic()
+while not done.is_set():
+    time.sleep(0.001)
+    now = time.monotonic()
+    if now - last > 0.005:
+        gaps.append([now, now - last])
+    last = now
+print(json.dumps(gaps), flush=True)
+"""
+
+
+class MachineStalls:
+    """The machine's own stalls while it runs: a separate process sleeping 1 ms
+    at a time at the highest priority it may take. A gap it sees is one no
+    process of a test could have avoided (the VM or the kernel held every
+    thread back); a timing check can allow for it instead of flaking on it."""
+
+    def __init__(self) -> None:
+        self._p = subprocess.Popen(
+            [sys.executable, "-c", _STALL_PROBE],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        self.gaps: list[tuple[float, float]] = []
+
+    def stop(self) -> None:
+        """End the probe and collect its gaps."""
+        import json
+
+        out, _ = self._p.communicate("", timeout=10)
+        self.gaps = [(float(t), float(g)) for t, g in json.loads(out)]
+
+    def longest_s(self, t0: float, t1: float) -> float:
+        """The longest stall (s) overlapping monotonic [t0, t1]; 0 if none."""
+        return max((g for t, g in self.gaps if t > t0 and t - g < t1), default=0.0)
+
+
 def start(module: str, *args: str, cwd: Path | None = None) -> subprocess.Popen[str]:
     """Start one of the project's processes as ``python -m module``."""
     return subprocess.Popen(

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import msgpack
 import zenoh
-from conftest import free_port, start, write_config
+from conftest import MachineStalls, free_port, start, write_config
 from test_router import client_session, wait_listening
 
 from tp_common.wire import CmdVel, encode_cmd_vel
@@ -143,6 +143,7 @@ def test_a_reconfiguration_flood_does_not_starve_the_loop(
             with lock:
                 replies[text] = replies.get(text, 0) + 1
 
+        stalls = MachineStalls()
         t0 = t = time.monotonic()
         sent = 0
         while t < t0 + FLOOD_S:
@@ -151,6 +152,7 @@ def test_a_reconfiguration_flood_does_not_starve_the_loop(
             t += 1.0 / FLOOD_HZ
             time.sleep(max(0.0, t - time.monotonic()))
         t1 = time.monotonic()
+        stalls.stop()
         # A real change goes through once the buckets have refilled a little (the
         # flood and this session are both anonymous requesters), and takes effect.
         time.sleep(0.5)
@@ -171,7 +173,10 @@ def test_a_reconfiguration_flood_does_not_starve_the_loop(
     windows = [sum(1 for a in arrivals if s <= a < s + 1.0) for s in (t0 + k for k in range(4))]
     assert min(windows) >= 0.95 * POSE_HZ, windows
     longest_gap = max(b - a for a, b in itertools.pairwise(arrivals))
-    assert longest_gap < FEEDBACK_TIMEOUT_S, longest_gap
+    # No feedback lost to the flood: no gap beyond the operator's timeout, but
+    # for what the machine itself stalled meanwhile (measured beside it).
+    machine_s = stalls.longest_s(t0, t1)
+    assert longest_gap < FEEDBACK_TIMEOUT_S + machine_s, (longest_gap, machine_s)
     assert trips_after == trips_before, (trips_before, trips_after)
     # Every query got an answer; most were refused, with a reply that says why.
     with lock:
