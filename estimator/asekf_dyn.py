@@ -72,16 +72,9 @@ class AsEkfDyn(AsEkf):
         super().__init__(x0, P0, Q, R, horizon_steps, gate_chi2)
         self.learn = learn
         self.params = (float(params[0]), float(params[1]), float(params[2]))
-        e = dynamics.DIM_LEARNING if learn else dynamics.DIM_SPEEDS
-        self._e = e
+        s, qs, p0s = dynamics.extra_states(self.params, q_speed, learn, params_var, q_params)
+        e = self._e = len(s)
         self._s0 = 3 * self._m  # first row of the extra states in P
-        s = np.zeros(e)
-        qs = list(q_speed)
-        p0s = list(q_speed)
-        if learn:
-            s[2:] = self.params
-            qs += list(q_params)
-            p0s += list(params_var)
         self._s = s
         self.Qs = np.diag(qs)  # per-tick noise of the extra states
         n = self._s0 + e

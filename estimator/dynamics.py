@@ -40,6 +40,26 @@ MAX_LAG_S = 2.0
 MIN_GAIN, MAX_GAIN = 0.5, 1.5
 
 
+def extra_states(
+    params: tuple[float, float, float],
+    q_speed: tuple[float, float],
+    learn: bool,
+    params_var: tuple[float, float, float],
+    q_params: tuple[float, float, float],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The extra states' start, per-tick noise and prior variances: the speeds
+    at rest, known to one tick's noise; when learning, the parameters too, at
+    ``params`` with variances ``params_var``, drifting by ``q_params`` a tick.
+    Each of the three is (DIM_SPEEDS,) or (DIM_LEARNING,)."""
+    s = np.zeros(DIM_LEARNING if learn else DIM_SPEEDS)
+    q, p0 = list(q_speed), list(q_speed)
+    if learn:
+        s[2:] = params
+        q += list(q_params)
+        p0 += list(params_var)
+    return s, np.array(q, dtype=float), np.array(p0, dtype=float)
+
+
 def response_mean(
     s_full: list[float], u: np.ndarray, dt_s: float, params: tuple[float, float, float]
 ) -> list[float]:

@@ -48,14 +48,8 @@ class ReplayDynEkf(EstimatorBase):
         self.learn = learn
         self.params = (float(params[0]), float(params[1]), float(params[2]))
         self._dt_s = dt_s
-        e = dynamics.DIM_LEARNING if learn else dynamics.DIM_SPEEDS
-        self._n = 3 + e
-        s = np.zeros(e)
-        qs, p0s = list(q_speed), list(q_speed)
-        if learn:
-            s[2:] = self.params
-            qs += list(q_params)
-            p0s += list(params_var)
+        s, qs, p0s = dynamics.extra_states(self.params, q_speed, learn, params_var, q_params)
+        self._n = 3 + len(s)
         self.Q = np.zeros((self._n, self._n))
         self.Q[:3, :3] = Q
         self.Q[3:, 3:] = np.diag(qs)

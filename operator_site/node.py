@@ -349,7 +349,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         if views is not None and not views.wait_started(VIEWS_START_TIMEOUT_S):
             log.warning("views: the renderer is not up; no predicted view until it is")
         station = _Station(
-            run_dir, inbox, presence, cmd_pub, display, views, bad, op.command_rate_hz
+            run_dir, inbox, presence, cmd_pub, display, views, bad, 1.0 / op.command_dt_s
         )
         # Poses that arrived while the run was set up are older than its start:
         # counted as received, not fused.

@@ -33,16 +33,10 @@ class RateLoop:
         self._resync = self.RESYNC_PERIODS if resync_periods is None else resync_periods
         self.iterations = 0
         self.deadline_misses = 0
-        self.skipped = 0
         self.max_period_s = 0.0
         self._errors = np.zeros(keep)
         self._next = time.monotonic() + self.period_s
         self._last = time.monotonic()
-
-    def skip(self, periods: int) -> None:
-        """Count ``periods`` the caller could not keep up with (and accounted for
-        itself, on its own deadlines)."""
-        self.skipped += periods
 
     def lateness_s(self) -> float:
         """How far past its scheduled start the current period is running (s, >= 0)."""

@@ -217,18 +217,27 @@ def test_launcher_forwards_sigint(tmp_path: Path, endpoint: str) -> None:
     assert "asekf" in out  # the operator still reports what it measured
 
 
-def test_port_in_use_is_a_clear_error(tmp_path: Path) -> None:
+def _run_on_a_taken_port(
+    tmp_path: Path, module: str
+) -> tuple[int, subprocess.CompletedProcess[str]]:
+    """Run ``python -m module`` on the run's endpoint while something else
+    listens there (another run); the port and what it printed."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
         cfg = str(_config(tmp_path, f"tcp/127.0.0.1:{port}"))
         out = subprocess.run(
-            [sys.executable, "-m", "channel", "--config", cfg],
+            [sys.executable, "-m", module, "--config", cfg],
             capture_output=True,
             text=True,
             timeout=60,
         )
+    return port, out
+
+
+def test_port_in_use_is_a_clear_error(tmp_path: Path) -> None:
+    port, out = _run_on_a_taken_port(tmp_path, "channel")
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
     assert f"cannot listen on tcp/127.0.0.1:{port}: address already in use" in out.stderr
@@ -238,17 +247,7 @@ def test_the_launcher_starts_no_robot_or_operator_without_its_channel(tmp_path: 
     """Another run holds the port: the channel cannot listen, and the launcher
     does not start the robot and the operator (they would join whatever listens
     there, another run's channel and its robot). One clear error, exit 2."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        s.listen()
-        port = s.getsockname()[1]
-        cfg = str(_config(tmp_path, f"tcp/127.0.0.1:{port}"))
-        out = subprocess.run(
-            [sys.executable, "-m", "tp_common.launch", "--config", cfg],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
+    _, out = _run_on_a_taken_port(tmp_path, "tp_common.launch")
     assert out.returncode == 2, out.stderr
     assert "address already in use" in out.stderr
     assert "the robot and the operator were not started" in out.stderr
