@@ -13,12 +13,11 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import free_port, start
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import NameOID
 from test_certs import STATION, _run, _snapshot
-from test_router import client_session, stop_ok, wait_listening
+from test_router import client_session, stop_ok, tls_router_at
 
 from tp_common import certs
 from tp_common.session import SessionError
@@ -91,19 +90,9 @@ def test_add_issues_an_identity_from_the_unchanged_ca(ca_dir: Path) -> None:
 @pytest.fixture
 def tls_router(ca_dir: Path) -> Iterator[str]:
     """``tp-router`` with mutual TLS from ``ca_dir``'s router identity; its endpoint."""
-    port = free_port()
-    ep = f"tls/127.0.0.1:{port}"
-    router = start(
-        "tp_common.router", "--zenoh-config", str(ca_dir / "router.json5"), "--listen", ep
-    )
-    try:
-        wait_listening("127.0.0.1", port, router)
+    with tls_router_at(ca_dir / "router.json5") as (ep, router):
         yield ep
         stop_ok(router)
-    finally:
-        if router.poll() is None:
-            router.kill()
-            router.wait()
 
 
 def test_an_added_identity_connects_to_the_running_router(

@@ -6,6 +6,7 @@ share: a short run config, waiting for a listener, the operator's short loop.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import signal
@@ -13,6 +14,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -75,6 +77,23 @@ def stop_ok(p: subprocess.Popen[str], sig: int = signal.SIGINT) -> tuple[str, st
         raise AssertionError(f"{p.args[:3]} did not stop on {sig!r}: {err}") from None
     assert p.returncode == 0, err
     return out, err
+
+
+@contextlib.contextmanager
+def tls_router_at(config: Path) -> Iterator[tuple[str, subprocess.Popen[str]]]:
+    """``tp-router`` with mutual TLS (and the ACL) of the json5 ``config`` on a
+    free loopback port, listening: its endpoint and process (killed at the end
+    if still running)."""
+    port = free_port()
+    ep = f"tls/127.0.0.1:{port}"
+    router = start("tp_common.router", "--zenoh-config", str(config), "--listen", ep)
+    try:
+        wait_listening("127.0.0.1", port, router)
+        yield ep, router
+    finally:
+        if router.poll() is None:
+            router.kill()
+            router.wait()
 
 
 def run_operator_leg(

@@ -18,8 +18,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import free_port, start
-from test_router import client_session, stop_ok, wait_listening
+from test_router import client_session, stop_ok, tls_router_at
 
 INTRUDER = "intruder"
 CMD_VEL = "tp/robot1/operator/out/cmd_vel"
@@ -42,18 +41,8 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture
 def tls_router(certs: Path) -> Iterator[tuple[str, subprocess.Popen[str]]]:
     """``tp-router`` with mutual TLS and the ACL on a free loopback port."""
-    port = free_port()
-    ep = f"tls/127.0.0.1:{port}"
-    router = start(
-        "tp_common.router", "--zenoh-config", str(certs / "router.json5"), "--listen", ep
-    )
-    try:
-        wait_listening("127.0.0.1", port, router)
-        yield ep, router
-    finally:
-        if router.poll() is None:
-            router.kill()
-            router.wait()
+    with tls_router_at(certs / "router.json5") as running:
+        yield running
 
 
 #: An audit line: action, key, identity, zid, and how many more within the window.

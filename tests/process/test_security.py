@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import free_port, start
+from conftest import start
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 from test_loop import PoseProbe
@@ -29,7 +29,7 @@ from test_router import (
     run_operator_leg,
     short_run_config,
     stop_ok,
-    wait_listening,
+    tls_router_at,
 )
 
 from tp_common.certs import IDENTITIES
@@ -62,19 +62,9 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture
 def tls_router(certs: Path) -> Iterator[str]:
     """``tp-router`` with mutual TLS and the ACL on a free loopback port; its endpoint."""
-    port = free_port()
-    ep = f"tls/127.0.0.1:{port}"
-    router = start(
-        "tp_common.router", "--zenoh-config", str(certs / "router.json5"), "--listen", ep
-    )
-    try:
-        wait_listening("127.0.0.1", port, router)
+    with tls_router_at(certs / "router.json5") as (ep, router):
         yield ep
         stop_ok(router)
-    finally:
-        if router.poll() is None:
-            router.kill()
-            router.wait()
 
 
 def _flags(certs: Path, identity: str, cfg: Path, ep: str) -> list[str]:
