@@ -44,6 +44,10 @@ class AsEkf(EstimatorBase):
     P0, Q, R : (3, 3) initial, per-tick process and measurement covariances.
     horizon_steps : N, the largest usable lag (ticks).
     gate_chi2 : Mahalanobis gate on the NIS (0: off).
+    velocity_noise : the spectral densities per squared speed of the linear
+        speed's and the yaw rate's noise (s, rad² s/m²), added to ``Q`` through
+        the motion Jacobian each tick (:func:`estimator.motion.velocity_noise`);
+        zeros for ``Q`` alone.
 
     Notes
     -----
@@ -62,6 +66,7 @@ class AsEkf(EstimatorBase):
         R: np.ndarray,
         horizon_steps: int,
         gate_chi2: float = 0.0,
+        velocity_noise: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         if horizon_steps < 0:
             raise ValueError("horizon_steps must be >= 0")
@@ -73,6 +78,14 @@ class AsEkf(EstimatorBase):
         self._head = 0
         self.Q = np.array(Q, dtype=float)
         self.R = np.array(R, dtype=float)
+        self.velocity_noise = (float(velocity_noise[0]), float(velocity_noise[1]))
+
+    def _process_noise(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
+        """The process noise (3, 3) of a tick from ``x`` with ``u``: ``Q``, plus
+        the velocity noise through the motion Jacobian when there is any."""
+        if self.velocity_noise == (0.0, 0.0):
+            return self.Q
+        return motion.velocity_noise(self.Q, float(x[2]), u, dt_s, *self.velocity_noise)
 
     # -- views ------------------------------------------------------------------
     def _pos(self, lag: int) -> int:
@@ -115,7 +128,7 @@ class AsEkf(EstimatorBase):
         # New block row F * (old top row); the oldest block (at `new`) falls off
         # because its row and column are overwritten here.
         row = F @ P[o : o + 3, :]
-        top = F @ P[o : o + 3, o : o + 3] @ F.T + self.Q
+        top = F @ P[o : o + 3, o : o + 3] @ F.T + self._process_noise(self._X[old], u, dt_s)
         P[k : k + 3, :] = row
         P[:, k : k + 3] = row.T
         P[k : k + 3, k : k + 3] = 0.5 * (top + top.T)
@@ -226,13 +239,14 @@ class AsEkfPmf(AsEkf):
         gate_chi2: float = 0.0,
         min_prob: float = 1e-6,
         learner: OnlinePmf | None = None,
+        velocity_noise: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         self.learner = learner
         self._since_relearn = 0
         pmf = np.asarray(pmf, dtype=float)
         if pmf.ndim != 1 or pmf.size == 0 or np.any(pmf < 0) or pmf.sum() <= 0:
             raise ValueError("pmf must be a non-empty, non-negative vector")
-        super().__init__(x0, P0, Q, R, pmf.size - 1, gate_chi2)
+        super().__init__(x0, P0, Q, R, pmf.size - 1, gate_chi2, velocity_noise)
         self.min_prob = min_prob
         self.set_pmf(pmf)
 

@@ -55,6 +55,8 @@ class Ekf(EstimatorBase):
     ----------
     x0 : (3,) initial state; P0, Q, R : (3, 3) initial, per-tick process and
         measurement covariances.
+    velocity_noise : as :class:`~estimator.asekf.AsEkf`'s: the velocity noise
+        added to ``Q`` through the motion Jacobian each tick.
     """
 
     name = "ekf"
@@ -66,8 +68,11 @@ class Ekf(EstimatorBase):
         Q: np.ndarray,
         R: np.ndarray,
         gate_chi2: float = 0.0,
+        velocity_noise: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         super().__init__(max_lag=None, gate_chi2=gate_chi2)
+        self._Q = np.array(Q, dtype=float)
+        self.velocity_noise = (float(velocity_noise[0]), float(velocity_noise[1]))
         self._f = _UnicycleEkf()
         self._f.x = np.asarray(x0, dtype=float).reshape(3, 1).copy()
         self._f.P = np.array(P0, dtype=float)
@@ -92,10 +97,15 @@ class Ekf(EstimatorBase):
         return self._history[-lag_steps].copy()
 
     def _predict(self, u: np.ndarray, dt_s: float) -> None:
-        self._history.append(self.x)
+        x = self.x
+        self._history.append(x)
         self._f._u = np.asarray(u, dtype=float)
         self._f._dt_s = dt_s
-        self._f.F = motion.jacobian(self.x, self._f._u, dt_s)
+        self._f.F = motion.jacobian(x, self._f._u, dt_s)
+        if self.velocity_noise != (0.0, 0.0):
+            self._f.Q = motion.velocity_noise(
+                self._Q, float(x[2]), self._f._u, dt_s, *self.velocity_noise
+            )
         self._f.predict()
 
     def _fuse(self, zs: np.ndarray, lags: list[int]) -> int:

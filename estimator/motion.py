@@ -78,6 +78,56 @@ def process_noise(q_xy_m2_per_s: float, q_yaw_rad2_per_s: float, dt_s: float) ->
     return np.diag([q_xy_m2_per_s * dt_s, q_xy_m2_per_s * dt_s, q_yaw_rad2_per_s * dt_s])
 
 
+def velocity_noise(
+    q: np.ndarray,
+    yaw: float,
+    u: np.ndarray,
+    dt_s: float,
+    speed_rel_s: float,
+    curvature_rad2_s_per_m2: float,
+) -> np.ndarray:
+    """Process noise of one step (3, 3): the floor ``q`` plus ``G M Gᵀ``, velocity
+    noise pushed through the step's Jacobian ``G`` with respect to ``u``.
+
+    The velocity noise is white, with spectral densities that grow with the
+    squared speed, as a wheel's slip and a floor's pull do (the velocity motion
+    model of Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005, §5.3 and
+    Table 7.2, with its per-step variances as densities so the tick drops out):
+    ``S_v = speed_rel_s v²`` (m²/s) on the linear speed and
+    ``S_w = curvature_rad2_s_per_m2 v²`` (rad²/s) on the yaw rate. Over a tick
+    the speeds' errors have variances ``S / dt``, so ``M = diag(S_v, S_w) / dt``.
+    Along the heading this adds ``S_v dt``, across it only the yaw rate's share.
+
+    Parameters
+    ----------
+    q : (3, 3) the floor, e.g. :func:`process_noise`.
+    yaw : heading before the step (rad); u : (2,) command; dt_s : step (s).
+    speed_rel_s, curvature_rad2_s_per_m2 : the densities per squared speed.
+    """
+    v, w = float(u[0]), float(u[1])
+    mid = yaw + 0.5 * w * dt_s
+    c, s = math.cos(mid), math.sin(mid)
+    mv = speed_rel_s * v * v / dt_s
+    mw = curvature_rad2_s_per_m2 * v * v / dt_s
+    # G = [[dt c, -h s], [dt s, h c], [0, dt]] with h = v dt² / 2.
+    h = 0.5 * v * dt_s * dt_s
+    a, b = dt_s * c, dt_s * s
+    out = np.array(q, dtype=float)
+    out[0, 0] += mv * a * a + mw * h * h * s * s
+    out[1, 1] += mv * b * b + mw * h * h * c * c
+    xy = mv * a * b - mw * h * h * s * c
+    out[0, 1] += xy
+    out[1, 0] += xy
+    xw = -mw * h * s * dt_s
+    yw = mw * h * c * dt_s
+    out[0, 2] += xw
+    out[2, 0] += xw
+    out[1, 2] += yw
+    out[2, 1] += yw
+    out[2, 2] += mw * dt_s * dt_s
+    return out
+
+
 def roll_forward(x: np.ndarray, commands: np.ndarray, dt_s: float) -> np.ndarray:
     """Roll a state forward through a sequence of commands, :func:`step` by step.
 

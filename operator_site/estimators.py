@@ -85,21 +85,25 @@ def make_estimators(
     rate = 1.0 / dt_s
     N = resolve_horizon(cfg, delay_cdf, rate, jitter_s)
     gate = cfg.gate_chi2
+    vn = (cfg.q_speed_rel_s, cfg.q_curvature_rad2_s_per_m2)
     out: dict[str, Estimator] = {}
     for name in names if names is not None else cfg.run:
         if name == "measured":
             out[name] = DelayedMeasurement(x0)
         elif name == "ekf":
-            out[name] = Ekf(x0, P0, Q, R)
+            out[name] = Ekf(x0, P0, Q, R, velocity_noise=vn)
         elif name == "asekf":
-            out[name] = AsEkf(x0, P0, Q, R, N, gate)
+            out[name] = AsEkf(x0, P0, Q, R, N, gate, vn)
         elif name == "asekf_pmf" and cfg.pmf_source == "online":
             learner = OnlinePmf(N, cfg.pmf_forgetting)
-            out[name] = AsEkfPmf(x0, P0, Q, R, learner.pmf, gate, learner=learner)
+            out[name] = AsEkfPmf(
+                x0, P0, Q, R, learner.pmf, gate, learner=learner, velocity_noise=vn
+            )
         elif name == "asekf_pmf":
             if delay_cdf is None:
                 raise ValueError("asekf_pmf needs the delay model")
-            out[name] = AsEkfPmf(x0, P0, Q, R, pmf_from_cdf(delay_cdf, rate, N), gate)
+            pmf = pmf_from_cdf(delay_cdf, rate, N)
+            out[name] = AsEkfPmf(x0, P0, Q, R, pmf, gate, velocity_noise=vn)
         elif name == "replay":
             out[name] = ReplayEkf(x0, P0, Q, R, N, dt_s, gate)
         elif name == "asekf_dyn":

@@ -548,6 +548,10 @@ class EstimatorConfig:
     pmf_forgetting: float
     q_xy_m2_per_s: float
     q_yaw_rad2_per_s: float
+    #: Velocity noise through the motion Jacobian, per squared speed
+    #: (:func:`estimator.motion.velocity_noise`).
+    q_speed_rel_s: float
+    q_curvature_rad2_s_per_m2: float
     r_xy_m2: float
     r_yaw_rad2: float
     p0_xy_m2: float
@@ -571,6 +575,7 @@ class EstimatorConfig:
             raise _FieldError("pmf_forgetting", "must be in (0, 1]")
         _positive(self, "q_xy_m2_per_s", "q_yaw_rad2_per_s", "r_xy_m2", "r_yaw_rad2",
                   "p0_xy_m2", "p0_yaw_rad2")  # fmt: skip
+        _non_negative(self, "q_speed_rel_s", "q_curvature_rad2_s_per_m2")
 
 
 @dataclass(frozen=True)

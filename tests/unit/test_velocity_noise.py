@@ -1,0 +1,129 @@
+"""Process noise from velocity noise through the motion Jacobian (Q = floor + G M Gᵀ)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimator import AsEkf, Ekf, motion
+
+DT = 1.0 / 500.0
+R = np.diag([3.58e-6, 3.58e-6, 1e-6])
+P0 = np.diag([1e-6, 1e-6, 1e-6])
+
+
+def test_velocity_noise_is_the_command_jacobian_times_m_times_its_transpose() -> None:
+    """The closed form equals ``G M Gᵀ`` with ``G`` the numerical Jacobian of the
+    step with respect to the command, at headings all round and turning."""
+    q = motion.process_noise(1e-4, 2e-4, DT)
+    sv, sw = 9e-4, 2.5e-3
+    for yaw, u in [(0.0, (0.3, 0.0)), (0.7, (0.3, 0.4)), (-2.9, (-0.5, 1.2)), (3.1, (0.0, 0.5))]:
+        ua = np.array(u)
+        x = np.array([0.0, 0.0, yaw])
+        eps = 1e-5  # central differences: exact up to eps² terms and rounding
+        G = np.column_stack(
+            [(motion.step(x, ua + e, DT) - motion.step(x, ua - e, DT)) / (2 * eps)
+             for e in np.eye(2) * eps]
+        )  # fmt: skip
+        M = np.diag([sv * ua[0] ** 2, sw * ua[0] ** 2]) / DT
+        got = motion.velocity_noise(q, yaw, ua, DT, sv, sw)
+        np.testing.assert_allclose(got, q + G @ M @ G.T, rtol=1e-6, atol=1e-18)
+        assert np.allclose(got, got.T)
+        assert np.all(np.linalg.eigvalsh(got) > 0)
+    # At rest there is none: the floor alone.
+    rest = motion.velocity_noise(q, 0.3, np.array([0.0, 0.4]), DT, sv, sw)
+    np.testing.assert_array_equal(rest, q)
+
+
+def test_along_the_heading_it_grows_by_the_density_times_the_tick() -> None:
+    q = np.zeros((3, 3))
+    got = motion.velocity_noise(q, math.pi / 2, np.array([0.5, 0.0]), DT, 1e-2, 0.0)
+    assert got[1, 1] == pytest.approx(1e-2 * 0.25 * DT)  # heading +y: all along y
+    assert abs(got[0, 0]) < 1e-20 and abs(got[0, 1]) < 1e-12
+
+
+def _noisy_drive(rel_density_s: float, ticks: int, seed: int) -> tuple[np.ndarray, ...]:
+    """A robot whose linear speed has white relative noise of density
+    ``rel_density_s`` (a per-tick variance of density / dt), on an S-curve; its
+    true poses and their measurements."""
+    rng = np.random.default_rng(seed)
+    k = np.arange(ticks)
+    u = np.column_stack([0.5 + 0.2 * np.sin(k / 400), 0.6 * np.sin(k / 700)])
+    truth = np.zeros((ticks + 1, 3))
+    for i in range(ticks):
+        actual = u[i] * [1.0 + rng.normal(0.0, math.sqrt(rel_density_s / DT)), 1.0]
+        truth[i + 1] = motion.step(truth[i], actual, DT)
+    z = truth + rng.normal(0.0, 1.0, truth.shape) * np.sqrt(np.diag(R))
+    return u, truth, z
+
+
+@pytest.mark.parametrize("make", ["asekf", "ekf"])
+def test_matched_velocity_noise_keeps_the_filter_consistent_along_the_track(make: str) -> None:
+    """On a robot with speed noise, measured every 0.2 s, the filter told that
+    noise through the Jacobian is consistent along the track (the innovation's
+    along-track part over its predicted variance averages 1) and overall (mean
+    NIS 3). Given the same noise as an isotropic Q of the same trace it is not:
+    the along-track noise is half what it predicts, the cross-track noise (none)
+    is over-predicted. Its mean NIS cannot show this (the misplaced variance
+    keeps the trace), so the along-track ratio is what is checked."""
+    density, every = 4e-3, 100
+    u, truth, z = _noisy_drive(density, 30000, seed=5)
+    v2 = float(np.mean(u[:, 0] ** 2))
+    floor = motion.process_noise(1e-8, 1e-8, DT)
+    iso = motion.process_noise(0.5 * density * v2, 1e-8, DT)
+
+    def run(Q: np.ndarray, vn: tuple[float, float]) -> tuple[float, float]:
+        f: AsEkf | Ekf
+        f = (
+            Ekf(truth[0], P0, Q, R, velocity_noise=vn)
+            if make == "ekf"
+            else AsEkf(truth[0], P0, Q, R, 30, velocity_noise=vn)
+        )
+        along = []
+        for i in range(len(u)):
+            f.predict(u[i], DT)
+            if (i + 1) % every == 0:
+                x, S = f.x, f.P + R
+                h = np.array([math.cos(x[2]), math.sin(x[2])])
+                along.append(float(h @ (z[i + 1, :2] - x[:2])) ** 2 / float(h @ S[:2, :2] @ h))
+                f.update(z[i + 1], 0, seq=i + 1)
+        nis = f.stats.mean_nis
+        assert nis is not None
+        return float(np.mean(along)), nis
+
+    along, nis = run(floor, (density, 0.0))
+    assert 0.8 < along < 1.2, along
+    assert 2.5 < nis < 3.5, nis
+    along_iso, _ = run(iso, (0.0, 0.0))
+    assert along_iso > 1.6, along_iso
+
+
+def test_the_asekf_is_consistent_with_late_measurements_under_velocity_noise() -> None:
+    """The same robot measured every 0.2 s, each measurement 25 ticks late."""
+    density, every, lag = 4e-3, 100, 25
+    u, truth, z = _noisy_drive(density, 30000, seed=6)
+    f = AsEkf(truth[0], P0, motion.process_noise(1e-8, 1e-8, DT), R, 30,
+              velocity_noise=(density, 0.0))  # fmt: skip
+    for i in range(len(u)):
+        f.predict(u[i], DT)
+        taken = i + 1 - lag
+        if taken > 0 and taken % every == 0:
+            f.update(z[taken], lag, seq=taken)
+    assert f.stats.updates == len(range(every, len(u) + 1 - lag, every))
+    assert 2.5 < (f.stats.mean_nis or 0.0) < 3.5, f.stats.mean_nis
+
+
+def test_no_velocity_noise_is_exactly_the_old_filter() -> None:
+    u, truth, z = _noisy_drive(1e-3, 500, seed=1)
+    Q = motion.process_noise(1e-4, 1e-4, DT)
+    a, b = AsEkf(truth[0], P0, Q, R, 10), AsEkf(truth[0], P0, Q, R, 10, velocity_noise=(0.0, 0.0))
+    for i in range(len(u)):
+        a.predict(u[i], DT)
+        b.predict(u[i], DT)
+        if i >= 10:
+            a.update(z[i - 10], 10)
+            b.update(z[i - 10], 10)
+    np.testing.assert_array_equal(a.augmented()[1], b.augmented()[1])
+    np.testing.assert_array_equal(a.x, b.x)
