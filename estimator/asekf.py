@@ -31,7 +31,8 @@ TINY = 1e-100
 RELEARN_EVERY = 50
 #: Up to this many possible lags, the pmf mode gathers their block rows of P.
 GATHER_MAX_LAGS = 8
-#: Every covariance entry is checked for being tiny once in this many ticks.
+#: Every covariance entry is checked for being tiny once in this many ticks
+#: (:meth:`AsEkf._flush_tiny`), counted by the filter itself.
 FLUSH_EVERY = 64
 
 
@@ -76,6 +77,7 @@ class AsEkf(EstimatorBase):
         self._X = np.tile(np.asarray(x0, dtype=float), (self._m, 1))  # (m, 3), ring of clones
         self._P = np.tile(np.asarray(P0, dtype=float), (self._m, self._m))  # (n, n), C order
         self._head = 0
+        self._ticks_to_flush = FLUSH_EVERY
         self.Q = np.array(Q, dtype=float)
         self.R = np.array(R, dtype=float)
         self.velocity_noise = (float(velocity_noise[0]), float(velocity_noise[1]))
@@ -134,29 +136,35 @@ class AsEkf(EstimatorBase):
         P[k : k + 3, k : k + 3] = 0.5 * (top + top.T)
         self._X[new] = motion.step(self._X[old], u, dt_s)
         self._head = new
-        self._flush_tiny(self.stats.predicts % FLUSH_EVERY)
+        self._flush_tiny()
 
-    def _flush_tiny(self, band: int) -> None:
-        """Zero the covariance entries below :data:`TINY` in one band of rows and
-        the matching columns (band ``band`` of :data:`FLUSH_EVERY`).
+    def _flush_tiny(self) -> None:
+        """Once every :data:`FLUSH_EVERY` calls (one a tick), zero every
+        covariance entry below :data:`TINY`.
 
-        Some cross-covariances decay geometrically (position against heading
-        while the robot turns in place). Left alone they become subnormal floats,
-        on which the CPU's arithmetic is 10-100x slower: measured here, a tick of
-        the filter went from 0.2 ms to 2.4 ms. Flushing them changes P by less
-        than 1e-100, far below any number this filter reports. One band a tick
-        spreads the cost evenly (no spike every FLUSH_EVERY ticks); rows and
-        columns together keep P exactly symmetric.
+        While the robot turns in place, the position-heading cross-covariances
+        of every pair of clones (two thirds of P) decay together, by about ten
+        orders of magnitude in 50 ticks. Left alone they become subnormal floats,
+        on which the CPU's arithmetic is 10-100x slower: an update's pass over P
+        went from about 0.1 ms to 10 ms and more, which stalled the live loop.
+        Flushing them changes P by less than 1e-100, far below any number this
+        filter reports.
+
+        The whole matrix is flushed at once, because a partial flush does not
+        hold: each update's rank-3 correction (:meth:`_correct`) reseeds a zeroed
+        entry from the tiny ones left in its row, so the decaying family lives on
+        (flushing one band of rows a tick let half of P go subnormal on Table 1's
+        raster). Zeroed all together, the family stays zero while the robot
+        turns in place: the covariance's pose-heading blocks then get no new
+        coupling until it drives again, and then a normal-sized one. One pass
+        costs about 0.1 ms for n = 333 (1.5 µs a tick); in 64 ticks an entry
+        just above TINY cannot decay to a subnormal.
         """
-        n = self._P.shape[0]
-        width = -(-n // FLUSH_EVERY)
-        lo, hi = band * width, min(n, (band + 1) * width)
-        if lo >= hi:
+        self._ticks_to_flush -= 1
+        if self._ticks_to_flush > 0:
             return
-        rows = self._P[lo:hi, :]
-        np.multiply(rows, np.abs(rows) >= TINY, out=rows)
-        cols = self._P[:, lo:hi]
-        np.multiply(cols, np.abs(cols) >= TINY, out=cols)
+        self._ticks_to_flush = FLUSH_EVERY
+        np.multiply(self._P, np.abs(self._P) >= TINY, out=self._P)
 
     def _fuse(self, zs: np.ndarray, lags: list[int]) -> int:
         """Known lags: gate each measurement on its own innovation, then fuse the

@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from estimator import dynamics, motion
-from estimator.asekf import FLUSH_EVERY, AsEkf
+from estimator.asekf import AsEkf
 
 
 class AsEkfDyn(AsEkf):
@@ -119,7 +119,7 @@ class AsEkfDyn(AsEkf):
         self._X[new] = xn
         self._s = sn
         self._head = new
-        self._flush_tiny(self.stats.predicts % FLUSH_EVERY)
+        self._flush_tiny()
 
     def _apply(self, dx: np.ndarray) -> None:
         s0 = self._s0
