@@ -3,7 +3,7 @@ make the AS-EKF worse than the EKF?
 
 Offline, on the raster path with the gamma(0.1 s, 0.02 s) downlink delay, over a
 grid of the plant's wheel lag (0-0.3 s), its tyres' scale error (0-8 %) and the
-filters' process noise q (three decades around the default), with the gate as
+filters' process noise q (three decades, 0.01-10x the default), with the gate as
 configured: each cell prints the EKF's and the AS-EKF's RMSE, the AS-EKF's gate
 refusals and lockout recoveries and its mean NIS, and the cells where the
 AS-EKF is worse than the EKF.
@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 LAGS_S = (0.0, 0.1, 0.2, 0.3)
 SCALES = (1.0, 0.96, 0.92)
-Q_FACTORS = (0.1, 1.0, 10.0)
+Q_FACTORS = (0.01, 0.1, 1.0, 10.0)
 
 
 def cell(args: tuple[float, float, float, int]) -> tuple[float, float, float, int, dict]:
