@@ -14,14 +14,18 @@ calibration rig with motion capture would:
    over E_b). The lag is a bounded scalar search; the gains are linear least
    squares for each lag.
 2. **UMBMark's squares** (:mod:`remote_site.umbmark`'s functions, no second
-   copy) for E_d and E_b. A turn by odometry really turns ``90° s / E_b``, with
+   copy) for E_d and E_b, driven after the step test, so the squares' driver
+   knows the lag it has just measured and stops the lagging wheels where it
+   means to (each leg its side and each turn 90° by the odometry, as UMBMark's
+   model has them). A turn by odometry really turns ``90° s / E_b``, with
    ``s`` the mean wheel radius scale, so the squares alone see only ``E_b / s``
    (3 % tyres on a 0.5 % wheelbase error would read as E_b = 1.036). The rig
    measures ``s`` apart, as Borenstein and Feng's scale error E_s: the true
-   path length over the odometry's during the linear steps. The encoders see
-   the disturbance the floor makes, so this ratio is free of it, unlike ``g_v``
-   (a 3 % speed error correlated over 0.5 s leaves ``g_v`` uncertain by about
-   0.3 %, which is 60 % of E_b's error).
+   path length over the odometry's while the linear steps cruise
+   (:func:`cruise_scale`; 0.01 % of ``s`` is 2 % of E_b's error). The encoders
+   see the disturbance the floor makes, so this ratio is free of it, unlike
+   ``g_v`` (a 3 % speed error correlated over 0.5 s leaves ``g_v`` uncertain by
+   about 0.3 %, which is 60 % of E_b's error).
 3. **The residual spread for Q.** The speeds the fitted model leaves
    unexplained, per tick (std ``sigma_v``, ``sigma_w``), are white velocity noise
    ``M = diag(sigma_v², sigma_w²)`` pushed through the Jacobian ``G`` of the
@@ -162,7 +166,7 @@ def run_steps(
     poses : (k+1, 3)
         The true poses (m, m, rad), the first before the first command.
     radius_scale : float
-        The true path length over the odometry's.
+        The true path length over the odometry's, cruising (:func:`cruise_scale`).
     """
     dt = sim.dt_s
     sim.reset(0.0, 0.0, 0.0)
@@ -179,17 +183,42 @@ def run_steps(
         odom.update(*sim.wheel_speeds(), dt)
         poses[k + 1] = sim.pose()
         odometry[k + 1] = odom.distance_m
-    # The scale from straight drives only, each from rest to rest, as chords
-    # (spot turns move the base's origin a little without any odometry distance).
-    still = ~np.any(schedule, axis=1)
-    rests = [0, *np.flatnonzero(still[:-1] & ~still[1:]) + 1, len(schedule)]
+    return commands, poses, cruise_scale(schedule, poses, odometry)
+
+
+def cruise_scale(schedule: np.ndarray, poses: np.ndarray, odometry: np.ndarray) -> float:
+    """The mean wheel radius scale: true path length over the odometry's, cruising.
+
+    Only the second half of each straight hold counts (``HOLD_S / 2`` after the
+    step, many lags: the wheels roll at a steady speed), each as a chord. While
+    the robot speeds up and brakes its base moves a little more or less than its
+    wheels roll (in the physics, rest to rest, +0.2 % on the test's forward
+    drive and -0.3 % on its backward one), so whole drives read the scale 0.04
+    to 0.07 % high, which is 8 to 14 % of E_b's error; cruising, it is within
+    0.01 %. Spot turns are left out too (they move the base's origin a little
+    without any odometry distance).
+
+    Parameters
+    ----------
+    schedule : (k, 2)
+        The test's commands before the limiter (m/s, rad/s).
+    poses : (k+1, 3)
+        The true poses (m, m, rad), the first before the first command.
+    odometry : (k+1,)
+        The odometry's distance (m) at the same instants.
+    """
+    # Holds are the runs of one command: a new one starts wherever the command changes.
+    change = np.any(np.diff(schedule, axis=0) != 0.0, axis=1)
+    starts = [0, *(np.flatnonzero(change) + 1)]
     true = odo = 0.0
-    for i, j in itertools.pairwise(rests):
-        if np.any(schedule[i:j, 1]) or not np.any(schedule[i:j, 0]):
+    for i, j in itertools.pairwise([*starts, len(schedule)]):
+        v, w = schedule[i]
+        if v == 0.0 or w != 0.0:
             continue
-        true += math.dist(poses[i, :2], poses[j, :2])
-        odo += abs(odometry[j] - odometry[i])
-    return commands, poses, true / odo
+        m = i + (j - i) // 2
+        true += math.dist(poses[m, :2], poses[j, :2])
+        odo += abs(odometry[j] - odometry[m])
+    return true / odo
 
 
 def fit_response(
@@ -266,7 +295,7 @@ def calibrate(
     repeats: int = STEP_REPEATS,
     quiet: bool = False,
 ) -> Calibration:
-    """The step-response test, then UMBMark, on the configured robot.
+    """The step-response test, then UMBMark with the lag it measured, on the configured robot.
 
     Parameters
     ----------
@@ -306,9 +335,11 @@ def calibrate(
         commands, poses, scale = run_steps(
             sim, odom, cfg.robot, step_schedule(cfg.robot, rc.dt_s, repeats)
         )
-        cw, ccw = drive_squares(sim, odom, cfg.robot, runs, side_m)
-    speeds = body_speeds(poses, rc.dt_s)
-    lag, g_v, g_w, res = fit_response(commands, speeds, rc.dt_s, 0.5 * cfg.robot.track_width_m)
+        speeds = body_speeds(poses, rc.dt_s)
+        half_track = 0.5 * cfg.robot.track_width_m
+        lag, g_v, g_w, res = fit_response(commands, speeds, rc.dt_s, half_track)
+        # The squares' driver stops for the lag just measured (umbmark._Driver).
+        cw, ccw = drive_squares(sim, odom, cfg.robot, runs, side_m, lag_s=lag)
     std = (float(np.std(res[:, 0])), float(np.std(res[:, 1])))
     response = StepResponse(lag, g_v, g_w, std[0], std[1], scale, len(commands))
     return Calibration(

@@ -36,7 +36,10 @@ corrected (actual) wheelbase, which is what the wheels' paths are apart.
 The robot drives the square on an open floor in simulated time, through the
 same :class:`~remote_site.safety.CommandGate` (speed and acceleration limits) as
 the remote site, with the configured E_d, E_b and wheel slip, closing each leg
-and turn on its odometry as a real robot does.
+and turn on its odometry as a real robot does, holding its heading by odometry
+on the legs and resting after each leg and turn until the encoders read the
+wheels still. Wheels whose speed loops lag (``tp-calibrate``'s plant, whose lag
+it measures first) are stopped for that lag (:class:`_Driver`).
 """
 
 from __future__ import annotations
@@ -71,8 +74,20 @@ DONE_RAD = 1e-4
 #: ... and is approached no slower than this (m/s, rad/s), so it does end.
 CREEP_MPS = 0.005
 CREEP_RADPS = 0.01
-#: Rest after each leg and turn, so the next starts from standstill (s).
+#: After each leg and turn the driver commands nothing for at least this long (s)
+#: and until the encoders read both wheels slower than ``REST_RADPS`` (rad/s: 0.2
+#: mm/s at the rim), so the next starts from standstill; it waits at most
+#: ``SETTLE_MAX_S`` (s).
 REST_S = 0.3
+REST_RADPS = 2e-3
+SETTLE_MAX_S = 5.0
+#: A straight leg holds its heading by odometry with this gain (rad/s per rad).
+#: The floor's disturbance would otherwise turn each 4 m leg of the beam plant by
+#: 4° rms (0.4° with the hold), the squares would not be UMBMark's, and E_b came
+#: out up to 31 % off its error (5 % with the hold; 3 runs, 4 seeds). Holding the
+#: odometry's heading keeps E_d's curvature: the encoders then read both wheels
+#: turning alike, as with no turn commanded.
+HEADING_GAIN_PER_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -247,50 +262,103 @@ def relative_error(estimate: float, truth: float) -> float:
 
 
 class _Driver:
-    """Drives the simulated robot by its odometry, in simulated time, through the gate."""
+    """Drives the simulated robot by its odometry, in simulated time, through the gate.
 
-    def __init__(self, sim: RobotSim, odom: Odometer, robot: RobotConfig) -> None:
+    Wheels whose speed loops lag their commands (first order, ``lag_s``) still
+    turn after the command stops: their speed decays as ``exp(-t / lag_s)``, so
+    they still cover ``lag_s`` times their speed by the encoders. The driver
+    closes each leg and turn on where the wheels will stop, the odometry plus
+    that owed travel, so a leg is its side and a turn 90° by the odometry, as
+    UMBMark's model has them. Closed on the odometry alone, the beam plant's
+    wheels (0.15 s) overshot each leg by 55 mm and each turn by up to 1.6°, and
+    the driver then hunted back for some turns and not for others (which, the
+    slip decided), so E_b came out 8 to 38 % off its error.
+
+    Parameters
+    ----------
+    sim, odom : the robot and its odometry.
+    robot : nominal geometry and the driver's limits.
+    lag_s : time constant of the wheels' speed loops (s); 0: wheels that do at
+        once what they are asked.
+    """
+
+    def __init__(self, sim: RobotSim, odom: Odometer, robot: RobotConfig, lag_s: float) -> None:
         self.sim = sim
         self.odom = odom
         self._robot = robot
         self._dt = sim.dt_s
+        self._lag_s = lag_s
         # Simulated time never waits, so the watchdog only sees the commands below.
         self._gate = CommandGate(robot, math.inf, BadMessages(log))
         self._t = 0.0
         self._seq = 0
+        # Body speeds (m/s, rad/s) over the last step, by the encoders.
+        self._speed = (0.0, 0.0)
+        # The odometry yaw the straight legs hold (rad): the last turn's target.
+        self._heading = odom.yaw_unwrapped_rad
 
     def _step(self, linear: float, angular: float) -> None:
         self._seq += 1
         self._gate.offer(CmdVel(self._seq, 0, linear, angular, "umbmark"), self._t)
         motor = self._gate.output(self._t, self._dt)
+        distance, yaw = self.odom.distance_m, self.odom.yaw_unwrapped_rad
         self.sim.step(motor.linear_mps, motor.angular_radps)
         self.odom.update(*self.sim.wheel_speeds(), self._dt)
+        self._speed = (
+            (self.odom.distance_m - distance) / self._dt,
+            (self.odom.yaw_unwrapped_rad - yaw) / self._dt,
+        )
         self._t += self._dt
 
+    def _distance_ahead_m(self) -> float:
+        """Odometry distance where the wheels stop if no more is commanded (m)."""
+        return self.odom.distance_m + self._lag_s * self._speed[0]
+
+    def _yaw_ahead_rad(self) -> float:
+        """Odometry yaw (unwrapped) where the wheels stop if no more is commanded (rad)."""
+        return self.odom.yaw_unwrapped_rad + self._lag_s * self._speed[1]
+
     def rest(self) -> None:
-        for _ in range(round(REST_S / self._dt)):
+        """Command nothing until the encoders read the wheels at rest (:data:`REST_S`)."""
+        for k in range(round(SETTLE_MAX_S / self._dt)):
+            left, right = self.odom.wheel_left, self.odom.wheel_right
+            if k * self._dt >= REST_S and max(abs(left), abs(right)) < REST_RADPS:
+                return
             self._step(0.0, 0.0)
+        log.warning("the wheels still turn %g s after a stop", SETTLE_MAX_S)
 
     def straight(self, distance_m: float) -> None:
-        """Drive ``distance_m`` forward by odometry, with no turn commanded."""
-        a = ACCEL_MARGIN * self._robot.max_linear_accel_mps2
+        """Drive ``distance_m`` forward by odometry, holding the odometry heading."""
+        r = self._robot
+        a = ACCEL_MARGIN * r.max_linear_accel_mps2
         end = self.odom.distance_m + distance_m
-        while (left := end - self.odom.distance_m) > DONE_M:
-            v = min(self._robot.max_linear_mps, max(CREEP_MPS, math.sqrt(2.0 * a * left)))
-            self._step(v, 0.0)
+        while (left := end - self._distance_ahead_m()) > DONE_M:
+            v = min(r.max_linear_mps, max(CREEP_MPS, math.sqrt(2.0 * a * left)))
+            # On the yaw ahead, whose rate is the command itself, the hold is a
+            # first-order loop whatever the lag: it cannot ring.
+            w = HEADING_GAIN_PER_S * (self._heading - self._yaw_ahead_rad())
+            self._step(v, max(-r.max_angular_radps, min(r.max_angular_radps, w)))
         self.rest()
 
     def turn_to(self, yaw_rad: float) -> None:
         """Turn on the spot until the (unwrapped) odometry yaw is ``yaw_rad``."""
-        a = ACCEL_MARGIN * self._robot.max_angular_accel_radps2
-        while abs(left := yaw_rad - self.odom.yaw_unwrapped_rad) > DONE_RAD:
-            w = min(self._robot.max_angular_radps, max(CREEP_RADPS, math.sqrt(2.0 * a * abs(left))))
+        r = self._robot
+        a = ACCEL_MARGIN * r.max_angular_accel_radps2
+        while abs(left := yaw_rad - self._yaw_ahead_rad()) > DONE_RAD:
+            w = min(r.max_angular_radps, max(CREEP_RADPS, math.sqrt(2.0 * a * abs(left))))
             self._step(0.0, math.copysign(w, left))
         self.rest()
+        self._heading = yaw_rad
 
 
 def drive_square(
-    sim: RobotSim, odom: Odometer, robot: RobotConfig, side_m: float, *, clockwise: bool
+    sim: RobotSim,
+    odom: Odometer,
+    robot: RobotConfig,
+    side_m: float,
+    *,
+    clockwise: bool,
+    lag_s: float = 0.0,
 ) -> tuple[float, float]:
     """Drive one UMBMark square from the origin; return the return error.
 
@@ -306,6 +374,9 @@ def drive_square(
         Side of the square (m).
     clockwise : bool
         Turn right (clockwise) or left at each corner.
+    lag_s : float
+        Time constant of the wheels' speed loops (s), as measured (0: wheels that
+        do at once what they are asked); the driver stops for it.
 
     Returns
     -------
@@ -314,7 +385,7 @@ def drive_square(
     """
     sim.reset(0.0, 0.0, 0.0)
     odom.reset(sim.pose())
-    drive = _Driver(sim, odom, robot)
+    drive = _Driver(sim, odom, robot, lag_s)
     sign = -1.0 if clockwise else 1.0
     for corner in range(1, 5):
         drive.straight(side_m)
@@ -425,17 +496,25 @@ def run_umbmark(cfg: RunConfig, runs: int = 5, side_m: float = 4.0) -> UmbmarkRe
 
 
 def drive_squares(
-    sim: RobotSim, odom: Odometer, robot: RobotConfig, runs: int, side_m: float
+    sim: RobotSim,
+    odom: Odometer,
+    robot: RobotConfig,
+    runs: int,
+    side_m: float,
+    lag_s: float = 0.0,
 ) -> tuple[list[tuple[float, float]], list[tuple[float, float]]]:
-    """``runs`` squares clockwise, then ``runs`` counter-clockwise (:func:`drive_square`).
+    """``runs`` squares clockwise, then ``runs`` counter-clockwise (:func:`drive_square`,
+    with the wheels' ``lag_s``).
 
     Returns
     -------
     tuple of list
         The clockwise and the counter-clockwise return errors ``(x, y)`` (m).
     """
-    cw = [drive_square(sim, odom, robot, side_m, clockwise=True) for _ in range(runs)]
-    ccw = [drive_square(sim, odom, robot, side_m, clockwise=False) for _ in range(runs)]
+    cw = [drive_square(sim, odom, robot, side_m, clockwise=True, lag_s=lag_s) for _ in range(runs)]
+    ccw = [
+        drive_square(sim, odom, robot, side_m, clockwise=False, lag_s=lag_s) for _ in range(runs)
+    ]
     return cw, ccw
 
 

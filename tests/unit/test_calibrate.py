@@ -1,5 +1,6 @@
 """tp-calibrate in process, in simulated time: it recovers a plant's known lag,
-gains, E_d and E_b, and its file loads through ``[estimator] calibration``.
+gains, E_d and E_b, on a quiet floor and on the default (disturbed, slipping)
+one, and its file loads through ``[estimator] calibration``.
 
 "Within 10 %" of E_d and E_b is of the error itself (as in test_umbmark.py):
 ``|E_est - E_true| <= 0.1 |E_true - 1|``.
@@ -57,25 +58,32 @@ def test_calibration_recovers_the_known_plant(known: tuple[RunConfig, Calibratio
     assert cal.response.lag_s == pytest.approx(truth["lag_s"], rel=0.1)
     assert cal.response.linear_gain == pytest.approx(truth["linear_gain"], rel=0.01)
     assert cal.response.angular_gain == pytest.approx(truth["angular_gain"], rel=0.01)
-    assert relative_error(cal.umbmark.estimate.e_d, truth["e_d"]) <= 0.1
     # Without the tyres' scale the squares would read E_b / s: far off; with it,
-    # within a few tens of per cent of the error (see the next test).
+    # on a quiet floor without slip, nothing random is left and the errors are
+    # recovered to a few per cent of themselves (0.04 % and 0.1 % when written).
     assert relative_error(truth["e_b"] / truth["radius_scale"], truth["e_b"]) > 1.0
-    assert relative_error(cal.umbmark.estimate.e_b, truth["e_b"]) <= 0.5
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="E_b is biased by the wheels' lag: odometry-closed turns overshoot by about "
-    "a tau of the stopping speed (13 % of E_b's error here at tau 0.15 s, 8 % at 0.1 s, "
-    "30 % on the default beam plant with 5 runs); issue 13",
-)
-def test_calibration_recovers_e_b_within_10_percent(known: tuple[RunConfig, Calibration]) -> None:
-    cfg, cal = known
-    assert relative_error(cal.umbmark.estimate.e_b, true_values(cfg)["e_b"]) <= 0.1
+    assert relative_error(cal.umbmark.estimate.e_b, truth["e_b"]) <= 0.02
+    assert relative_error(cal.umbmark.estimate.e_d, truth["e_d"]) <= 0.02
     # A quiet floor leaves little unexplained: a few mm/s per tick.
     assert 0 < cal.response.linear_residual_std_mps < 0.02
     assert cal.noise.q_xy_m2_per_s > 0 and cal.noise.q_yaw_rad2_per_s > 0
+
+
+def test_calibration_of_the_default_robot_is_within_10_percent() -> None:
+    # The default config as it is: the beam plant's lagging wheels, small tyres,
+    # the floor's disturbance and the wheels' slip. One run each way on a 2 m
+    # square and one step test keep it to seconds; a small square is also the
+    # better one here (the slip's random walk grows faster with the side than
+    # the return errors do): over seeds 1 to 8 this reads E_b within 7.5 %, E_d
+    # within 3.2 % and the lag within 8.5 %, and the default seed 2.8 %, 3.2 %
+    # and 2.6 %.
+    cfg = load_config()
+    assert cfg.remote.plant == "beam" and cfg.remote.plant_config.disturbance_speed_rel > 0
+    cal = calibrate(cfg, runs=1, side_m=2.0, repeats=1)
+    truth = true_values(cfg)
+    assert relative_error(cal.umbmark.estimate.e_b, truth["e_b"]) <= 0.1
+    assert relative_error(cal.umbmark.estimate.e_d, truth["e_d"]) <= 0.1
+    assert cal.response.lag_s == pytest.approx(truth["lag_s"], rel=0.1)
 
 
 def test_the_fit_recovers_a_synthetic_first_order_response() -> None:

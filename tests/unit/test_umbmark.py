@@ -9,10 +9,14 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 
+from remote_site.calibrate import quiet_plant
+from remote_site.odometry import Odometer
 from remote_site.umbmark import (
     Errors,
+    _Driver,
     first_order_errors,
     geometry,
     relative_error,
@@ -109,3 +113,34 @@ def test_umbmark_recovers_errors_of_the_other_sign(cfg: RunConfig) -> None:
     result = run_umbmark(dataclasses.replace(cfg, remote=remote), runs=1, side_m=SIDE_M)
     assert relative_error(result.estimate.e_d, 0.997) <= 0.1
     assert relative_error(result.estimate.e_b, 0.99) <= 0.1
+
+
+def _legs_and_turn(cfg: RunConfig, lag_s: float) -> tuple[float, float, tuple[float, float]]:
+    """A 1 m leg and a 90° left turn on the beam plant's lagging wheels (quiet floor,
+    no slip), driven for ``lag_s``: the odometry's leg (m), turn (rad) and the
+    encoders' wheel speeds at the end (rad/s)."""
+    from remote_site.sim import RobotSim
+
+    rc = cfg.remote
+    plant = quiet_plant(rc.plants.beam)
+    assert plant.wheel_lag_s > 0.1
+    with RobotSim(cfg.robot, rc.dt_s, plant=plant) as sim:
+        odom = Odometer(cfg.robot, 0.0, np.random.default_rng(0))
+        odom.reset(sim.pose())
+        drive = _Driver(sim, odom, cfg.robot, lag_s)
+        drive.straight(1.0)
+        leg = odom.distance_m
+        drive.turn_to(0.5 * math.pi)
+        return leg, odom.yaw_unwrapped_rad, (odom.wheel_left, odom.wheel_right)
+
+
+def test_the_driver_stops_lagging_wheels_where_it_means_to(cfg: RunConfig) -> None:
+    # UMBMark's model has each leg its side and each turn 90° by the odometry.
+    lag = cfg.remote.plants.beam.wheel_lag_s
+    leg, turn, wheels = _legs_and_turn(cfg, lag)
+    assert leg == pytest.approx(1.0, abs=1e-3)
+    assert turn == pytest.approx(0.5 * math.pi, abs=5e-4)
+    assert max(map(abs, wheels)) < 2e-3
+    # Closed on the odometry alone, the same wheels run on past the end.
+    leg, turn, _ = _legs_and_turn(cfg, 0.0)
+    assert leg > 1.01
