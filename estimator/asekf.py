@@ -45,10 +45,9 @@ class AsEkf(EstimatorBase):
     P0, Q, R : (3, 3) initial, per-tick process and measurement covariances.
     horizon_steps : N, the largest usable lag (ticks).
     gate_chi2 : Mahalanobis gate on the NIS (0: off).
-    velocity_noise : the spectral densities per squared speed of the linear
-        speed's and the yaw rate's noise (s, rad² s/m²), added to ``Q`` through
-        the motion Jacobian each tick (:func:`estimator.motion.velocity_noise`);
-        zeros for ``Q`` alone.
+    velocity_noise : the velocity noise's densities ``(a1, a2, a3, a4)``, added
+        to ``Q`` through the motion Jacobian each tick
+        (:func:`estimator.motion.velocity_noise`); zeros for ``Q`` alone.
 
     Notes
     -----
@@ -67,7 +66,7 @@ class AsEkf(EstimatorBase):
         R: np.ndarray,
         horizon_steps: int,
         gate_chi2: float = 0.0,
-        velocity_noise: tuple[float, float] = (0.0, 0.0),
+        velocity_noise: tuple[float, ...] = motion.NO_VELOCITY_NOISE,
     ) -> None:
         if horizon_steps < 0:
             raise ValueError("horizon_steps must be >= 0")
@@ -80,14 +79,14 @@ class AsEkf(EstimatorBase):
         self._ticks_to_flush = FLUSH_EVERY
         self.Q = np.array(Q, dtype=float)
         self.R = np.array(R, dtype=float)
-        self.velocity_noise = (float(velocity_noise[0]), float(velocity_noise[1]))
+        self.velocity_noise = motion.velocity_alphas(velocity_noise)
 
     def _process_noise(self, x: np.ndarray, u: np.ndarray, dt_s: float) -> np.ndarray:
         """The process noise (3, 3) of a tick from ``x`` with ``u``: ``Q``, plus
         the velocity noise through the motion Jacobian when there is any."""
-        if self.velocity_noise == (0.0, 0.0):
+        if self.velocity_noise == motion.NO_VELOCITY_NOISE:
             return self.Q
-        return motion.velocity_noise(self.Q, float(x[2]), u, dt_s, *self.velocity_noise)
+        return motion.velocity_noise(self.Q, float(x[2]), u, dt_s, self.velocity_noise)
 
     # -- views ------------------------------------------------------------------
     def _pos(self, lag: int) -> int:
@@ -247,7 +246,7 @@ class AsEkfPmf(AsEkf):
         gate_chi2: float = 0.0,
         min_prob: float = 1e-6,
         learner: OnlinePmf | None = None,
-        velocity_noise: tuple[float, float] = (0.0, 0.0),
+        velocity_noise: tuple[float, ...] = motion.NO_VELOCITY_NOISE,
     ) -> None:
         self.learner = learner
         self._since_relearn = 0

@@ -190,6 +190,21 @@ class EstimatorBase:
         self._refused_in_row = 0
         self._ungated_left = 0
         self._last_u = (0.0, 0.0)
+        self._gains: tuple[float, float] | None = None
+
+    def set_command_gains(self, linear: float, angular: float) -> None:
+        """Predict with the commands times these gains from now on: the robot's
+        settled speeds over its commands, as a calibration measures them (tyres
+        smaller than the datasheet's drive slower). (1, 1) is the nominal model.
+
+        Raises
+        ------
+        ValueError
+            A gain that is not a finite number > 0.
+        """
+        if not (0.0 < linear < math.inf and 0.0 < angular < math.inf):
+            raise ValueError(f"command gains must be finite and > 0, got {linear}, {angular}")
+        self._gains = None if (linear, angular) == (1.0, 1.0) else (float(linear), float(angular))
 
     def predict(self, u: np.ndarray, dt_s: float) -> None:
         """Advance one tick of ``dt_s`` (s) with command ``u`` = (linear m/s,
@@ -209,6 +224,8 @@ class EstimatorBase:
         else:
             self.stats.rejected_commands += 1
             ua = np.array(self._last_u)
+        if self._gains is not None:
+            ua = ua * self._gains
         self._predict(ua, dt_s)
         self.stats.predicts += 1
 
@@ -227,6 +244,7 @@ class EstimatorBase:
         valid = (np.abs(us[:, 0]) <= motion.ABSURD_LINEAR_MPS) & (
             np.abs(us[:, 1]) <= motion.ABSURD_ANGULAR_RADPS
         )  # NaN fails both comparisons
+        gains = self._gains
         for i, ok in enumerate(valid.tolist()):
             if ok:
                 u = us[i]
@@ -234,6 +252,8 @@ class EstimatorBase:
             else:
                 self.stats.rejected_commands += 1
                 u = np.array(self._last_u)
+            if gains is not None:
+                u = u * gains
             self._predict(u, dt_s)
             out[i] = self.x
         self.stats.predicts += len(us)

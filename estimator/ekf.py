@@ -68,11 +68,11 @@ class Ekf(EstimatorBase):
         Q: np.ndarray,
         R: np.ndarray,
         gate_chi2: float = 0.0,
-        velocity_noise: tuple[float, float] = (0.0, 0.0),
+        velocity_noise: tuple[float, ...] = motion.NO_VELOCITY_NOISE,
     ) -> None:
         super().__init__(max_lag=None, gate_chi2=gate_chi2)
         self._Q = np.array(Q, dtype=float)
-        self.velocity_noise = (float(velocity_noise[0]), float(velocity_noise[1]))
+        self.velocity_noise = motion.velocity_alphas(velocity_noise)
         self._f = _UnicycleEkf()
         self._f.x = np.asarray(x0, dtype=float).reshape(3, 1).copy()
         self._f.P = np.array(P0, dtype=float)
@@ -102,9 +102,9 @@ class Ekf(EstimatorBase):
         self._f._u = np.asarray(u, dtype=float)
         self._f._dt_s = dt_s
         self._f.F = motion.jacobian(x, self._f._u, dt_s)
-        if self.velocity_noise != (0.0, 0.0):
+        if self.velocity_noise != motion.NO_VELOCITY_NOISE:
             self._f.Q = motion.velocity_noise(
-                self._Q, float(x[2]), self._f._u, dt_s, *self.velocity_noise
+                self._Q, float(x[2]), self._f._u, dt_s, self.velocity_noise
             )
         self._f.predict()
 

@@ -78,37 +78,56 @@ def process_noise(q_xy_m2_per_s: float, q_yaw_rad2_per_s: float, dt_s: float) ->
     return np.diag([q_xy_m2_per_s * dt_s, q_xy_m2_per_s * dt_s, q_yaw_rad2_per_s * dt_s])
 
 
+#: No velocity noise: the four densities of :func:`velocity_noise` all zero.
+NO_VELOCITY_NOISE = (0.0, 0.0, 0.0, 0.0)
+
+
+def velocity_alphas(alphas: tuple[float, ...] | list[float]) -> tuple[float, float, float, float]:
+    """``alphas`` checked as :func:`velocity_noise`'s four densities, as floats.
+
+    Raises
+    ------
+    ValueError
+        Not four finite numbers >= 0.
+    """
+    a = tuple(float(x) for x in alphas)
+    if len(a) != 4 or not all(math.isfinite(x) and x >= 0.0 for x in a):
+        raise ValueError(f"velocity noise must be 4 finite numbers >= 0, got {alphas!r}")
+    return a[0], a[1], a[2], a[3]
+
+
 def velocity_noise(
-    q: np.ndarray,
-    yaw: float,
-    u: np.ndarray,
-    dt_s: float,
-    speed_rel_s: float,
-    curvature_rad2_s_per_m2: float,
+    q: np.ndarray, yaw: float, u: np.ndarray, dt_s: float, alphas: tuple[float, ...]
 ) -> np.ndarray:
     """Process noise of one step (3, 3): the floor ``q`` plus ``G M Gᵀ``, velocity
     noise pushed through the step's Jacobian ``G`` with respect to ``u``.
 
-    The velocity noise is white, with spectral densities that grow with the
-    squared speed, as a wheel's slip and a floor's pull do (the velocity motion
-    model of Thrun, Burgard and Fox, *Probabilistic Robotics*, 2005, §5.3 and
-    Table 7.2, with its per-step variances as densities so the tick drops out):
-    ``S_v = speed_rel_s v²`` (m²/s) on the linear speed and
-    ``S_w = curvature_rad2_s_per_m2 v²`` (rad²/s) on the yaw rate. Over a tick
-    the speeds' errors have variances ``S / dt``, so ``M = diag(S_v, S_w) / dt``.
-    Along the heading this adds ``S_v dt``, across it only the yaw rate's share.
+    This is the velocity motion model of Thrun, Burgard and Fox (*Probabilistic
+    Robotics*, 2005, §5.3 and Table 7.2), with its four ``alpha`` parameters as
+    spectral densities so that the tick drops out: white noise on the linear
+    speed and on the yaw rate, of densities
+
+    * ``S_v = a1 v² + a2 w²`` (m²/s),
+    * ``S_w = a3 v² + a4 w²`` (rad²/s),
+
+    growing with the commanded speeds, as a wheel's slip, a floor's pull and a
+    model's error over the wheels' lag do, and zero at rest. Over a tick the
+    speeds' errors have variances ``S / dt``, so ``M = diag(S_v, S_w) / dt``.
+    Along the heading this adds ``S_v dt``, in yaw ``S_w dt``.
 
     Parameters
     ----------
     q : (3, 3) the floor, e.g. :func:`process_noise`.
     yaw : heading before the step (rad); u : (2,) command; dt_s : step (s).
-    speed_rel_s, curvature_rad2_s_per_m2 : the densities per squared speed.
+    alphas : ``(a1, a2, a3, a4)``: a1 (s), a2 (m² s / rad²), a3 (rad² s / m²),
+        a4 (s).
     """
     v, w = float(u[0]), float(u[1])
+    a1, a2, a3, a4 = alphas
+    mv = (a1 * v * v + a2 * w * w) / dt_s
+    mw = (a3 * v * v + a4 * w * w) / dt_s
     mid = yaw + 0.5 * w * dt_s
     c, s = math.cos(mid), math.sin(mid)
-    mv = speed_rel_s * v * v / dt_s
-    mw = curvature_rad2_s_per_m2 * v * v / dt_s
     # G = [[dt c, -h s], [dt s, h c], [0, dt]] with h = v dt² / 2.
     h = 0.5 * v * dt_s * dt_s
     a, b = dt_s * c, dt_s * s

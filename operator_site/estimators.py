@@ -11,13 +11,16 @@ import numpy as np
 from estimator import motion
 from estimator.asekf import AsEkf, AsEkfPmf
 from estimator.asekf_dyn import AsEkfDyn
-from estimator.base import Estimator
+from estimator.base import Estimator, EstimatorBase
 from estimator.ekf import Ekf
 from estimator.pmf import Cdf, OnlinePmf, horizon_from_cdf, pmf_from_cdf
 from estimator.replay import DeadReckoning, DelayedMeasurement, ReplayEkf
 from estimator.replay_dyn import ReplayDynEkf
 from tp_common.config import ESTIMATOR_NAMES, EstimatorConfig
 
+#: The estimators that predict with the nominal kinematics and so take
+#: ``[estimator] command_gains`` (the dynamics filters have gains of their own).
+KINEMATIC = frozenset({"ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning"})
 #: The horizon derived from a delay model covers this quantile of its delays ...
 HORIZON_QUANTILE = 0.999
 #: ... times this margin, plus :data:`HORIZON_EXTRA_STEPS` for the transport.
@@ -85,33 +88,35 @@ def make_estimators(
     rate = 1.0 / dt_s
     N = resolve_horizon(cfg, delay_cdf, rate, jitter_s)
     gate = cfg.gate_chi2
-    vn = (cfg.q_speed_rel_s, cfg.q_curvature_rad2_s_per_m2)
+    vn = cfg.velocity_noise
     out: dict[str, Estimator] = {}
     for name in names if names is not None else cfg.run:
+        est: EstimatorBase
         if name == "measured":
-            out[name] = DelayedMeasurement(x0)
+            est = DelayedMeasurement(x0)
         elif name == "ekf":
-            out[name] = Ekf(x0, P0, Q, R, velocity_noise=vn)
+            est = Ekf(x0, P0, Q, R, velocity_noise=vn)
         elif name == "asekf":
-            out[name] = AsEkf(x0, P0, Q, R, N, gate, vn)
+            est = AsEkf(x0, P0, Q, R, N, gate, vn)
         elif name == "asekf_pmf" and cfg.pmf_source == "online":
             learner = OnlinePmf(N, cfg.pmf_forgetting)
-            out[name] = AsEkfPmf(
-                x0, P0, Q, R, learner.pmf, gate, learner=learner, velocity_noise=vn
-            )
+            est = AsEkfPmf(x0, P0, Q, R, learner.pmf, gate, learner=learner, velocity_noise=vn)
         elif name == "asekf_pmf":
             if delay_cdf is None:
                 raise ValueError("asekf_pmf needs the delay model")
             pmf = pmf_from_cdf(delay_cdf, rate, N)
-            out[name] = AsEkfPmf(x0, P0, Q, R, pmf, gate, velocity_noise=vn)
+            est = AsEkfPmf(x0, P0, Q, R, pmf, gate, velocity_noise=vn)
         elif name == "replay":
-            out[name] = ReplayEkf(x0, P0, Q, R, N, dt_s, gate)
+            est = ReplayEkf(x0, P0, Q, R, N, dt_s, gate)
         elif name == "asekf_dyn":
-            out[name] = AsEkfDyn(x0, P0, Q, R, N, **dynamics_settings(cfg, dt_s))
+            est = AsEkfDyn(x0, P0, Q, R, N, **dynamics_settings(cfg, dt_s))
         elif name == "replay_dyn":
-            out[name] = ReplayDynEkf(x0, P0, Q, R, N, dt_s, **dynamics_settings(cfg, dt_s))
+            est = ReplayDynEkf(x0, P0, Q, R, N, dt_s, **dynamics_settings(cfg, dt_s))
         elif name == "dead_reckoning":
-            out[name] = DeadReckoning(x0, N, dt_s)
+            est = DeadReckoning(x0, N, dt_s)
         else:
             raise ValueError(f"unknown estimator {name!r}")
+        if name in KINEMATIC:
+            est.set_command_gains(*cfg.command_gains)
+        out[name] = est
     return out

@@ -548,10 +548,11 @@ class EstimatorConfig:
     pmf_forgetting: float
     q_xy_m2_per_s: float
     q_yaw_rad2_per_s: float
-    #: Velocity noise through the motion Jacobian, per squared speed
-    #: (:func:`estimator.motion.velocity_noise`).
-    q_speed_rel_s: float
-    q_curvature_rad2_s_per_m2: float
+    #: Velocity noise through the motion Jacobian, Thrun's four alphas as
+    #: densities (:func:`estimator.motion.velocity_noise`).
+    velocity_noise: tuple[float, ...]
+    #: The kinematic estimators' gains on the commanded (linear, angular) speeds.
+    command_gains: tuple[float, ...]
     r_xy_m2: float
     r_yaw_rad2: float
     p0_xy_m2: float
@@ -575,7 +576,10 @@ class EstimatorConfig:
             raise _FieldError("pmf_forgetting", "must be in (0, 1]")
         _positive(self, "q_xy_m2_per_s", "q_yaw_rad2_per_s", "r_xy_m2", "r_yaw_rad2",
                   "p0_xy_m2", "p0_yaw_rad2")  # fmt: skip
-        _non_negative(self, "q_speed_rel_s", "q_curvature_rad2_s_per_m2")
+        if len(self.velocity_noise) != 4 or min(self.velocity_noise) < 0.0:
+            raise _FieldError("velocity_noise", "must be 4 numbers >= 0 (a1, a2, a3, a4)")
+        if len(self.command_gains) != 2 or not min(self.command_gains) > 0.0:
+            raise _FieldError("command_gains", "must be 2 numbers > 0 (linear, angular)")
 
 
 @dataclass(frozen=True)

@@ -60,6 +60,11 @@ def test_constant_delay_needs_no_std() -> None:
         ({"zenoh": {"mode": "mesh"}}, "zenoh.mode", "mesh"),
         ({"estimator": {"horizon_steps": 2.5}}, "estimator.horizon_steps", 2.5),
         ({"remote": {"seed": True}}, "remote.seed", True),
+        ({"estimator": {"velocity_noise": [1e-3, 0.0, -1.0, 0.0]}}, "estimator.velocity_noise",
+         (1e-3, 0.0, -1.0, 0.0)),
+        ({"estimator": {"velocity_noise": [1e-3]}}, "estimator.velocity_noise", (1e-3,)),
+        ({"estimator": {"command_gains": [0.97, 0.0]}}, "estimator.command_gains", (0.97, 0.0)),
+        ({"estimator": {"command_gains": ["x", 1.0]}}, "estimator.command_gains[0]", "x"),
     ],
 )  # fmt: skip
 def test_bad_values_name_the_key_and_value(user: dict, key: str, value: object) -> None:
