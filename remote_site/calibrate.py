@@ -26,15 +26,21 @@ calibration rig with motion capture would:
    see the disturbance the floor makes, so this ratio is free of it, unlike
    ``g_v`` (a 3 % speed error correlated over 0.5 s leaves ``g_v`` uncertain by
    about 0.3 %, which is 60 % of E_b's error).
-3. **The residual spread for Q.** The speeds the fitted model leaves
-   unexplained, per tick (std ``sigma_v``, ``sigma_w``), are white velocity noise
-   ``M = diag(sigma_v², sigma_w²)`` pushed through the Jacobian ``G`` of the
-   unicycle step with respect to ``(v, w)``: ``Q = G M Gᵀ`` (3 x 3, per tick).
-   The estimators take an isotropic Q (``q_xy_m2_per_s``, ``q_yaw_rad2_per_s``,
-   :func:`estimator.motion.process_noise`), which cannot hold ``G M Gᵀ``'s
-   heading-dependent x-y block; the file gets its isotropic equivalent, the
-   mean over the test's ticks of the x-y block's trace / 2 and of the yaw
-   entry, as rates (per second).
+3. **Q from the model's own errors.** What the estimators' kinematic model
+   (with the gains just measured) misses over the span it predicts blind, the
+   feedback delay (:data:`NOISE_WINDOW_S`), is measured directly: from the true
+   pose at the start of each window of the step test, the model is rolled
+   through the window's limited commands and its end is compared with the
+   true pose. The errors along the heading and in yaw are fitted, by
+   non-negative least squares, to the velocity motion model's densities
+   (Thrun et al.'s four alphas, :func:`estimator.motion.velocity_noise`):
+   ``E[e_along²] = dt Σ (a1 v² + a2 w²)`` and ``E[e_yaw²] = dt Σ (a3 v² + a4 w²)``
+   over the window's ticks, plus a floor each (the rate at rest). This is the
+   residual spread the issue asks for, taken where it matters: the wheels' lag
+   is most of what the kinematic model misses, and its error is correlated
+   over the window, which a per-tick residual spread would miss (it read
+   three orders of magnitude low). The estimators then get ``Q = floor + G M
+   Gᵀ`` every tick, ``G`` the step's Jacobian with respect to ``(v, w)``.
 
 The result is printed and written as a fragment of the run configuration, of
 ``[estimator]`` keys only, which ``[estimator] calibration = FILE`` merges over
@@ -56,9 +62,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.optimize import minimize_scalar
+from scipy.optimize import minimize_scalar, nnls
 from scipy.signal import lfilter
 
+from estimator import motion
 from remote_site.odometry import Odometer
 from remote_site.umbmark import UmbmarkResult, analyse, drive_squares, relative_error
 from tp_common.cli import EXIT_USAGE
@@ -79,6 +86,12 @@ ANGULAR_STEPS = (0.5, 1.0, 0.0, -1.0, 0.0)
 STEP_REPEATS = 3
 #: The lag is searched in this range (s).
 LAG_BOUNDS_S = (1e-4, 2.0)
+#: The span the process noise is fitted over by default (s): the paper's feedback
+#: delay, over which the estimators predict with no measurement.
+NOISE_WINDOW_S = 0.1
+#: The smallest floor written (m²/s, rad²/s): a robot at rest on the rig does not
+#: move at all, and a zero floor would let the covariance collapse while it stands.
+MIN_FLOOR = 1e-8
 
 
 @dataclass(frozen=True)
@@ -110,19 +123,29 @@ class StepResponse:
 
 @dataclass(frozen=True)
 class ProcessNoise:
-    """Q from the residual spread through the motion Jacobian.
+    """The kinematic model's velocity noise, fitted to its errors over a window.
 
     Attributes
     ----------
-    per_tick : (3, 3) array
-        The mean over the test's ticks of ``G M Gᵀ`` (m², rad²).
+    alphas : (a1, a2, a3, a4)
+        The densities of :func:`estimator.motion.velocity_noise`.
     q_xy_m2_per_s, q_yaw_rad2_per_s : float
-        Its isotropic equivalent as the estimator's variance growth rates.
+        The floor: the errors' growth rates at rest (at least :data:`MIN_FLOOR`).
+    window_s : float
+        The window the errors were measured over (s).
+    windows : int
+        How many windows were fitted.
+    consistency : (along, yaw)
+        The squared errors summed over the windows, over the fitted variances
+        summed: 1 where the fitted model is consistent on the whole.
     """
 
-    per_tick: np.ndarray
+    alphas: tuple[float, float, float, float]
     q_xy_m2_per_s: float
     q_yaw_rad2_per_s: float
+    window_s: float
+    windows: int
+    consistency: tuple[float, float]
 
 
 @dataclass(frozen=True)
@@ -258,27 +281,49 @@ def fit_response(
 
 
 def process_noise(
-    commands: np.ndarray, poses: np.ndarray, std: tuple[float, float], dt_s: float
+    commands: np.ndarray,
+    poses: np.ndarray,
+    gains: tuple[float, float],
+    dt_s: float,
+    window_s: float = 0.1,
 ) -> ProcessNoise:
-    """``G M Gᵀ`` averaged over the test's ticks, and its isotropic equivalent.
+    """Fit the velocity noise to the kinematic model's errors over ``window_s``.
 
-    ``G`` is the Jacobian of :func:`estimator.motion.step` with respect to
-    ``(v, w)`` at each tick's command and heading; ``M = diag(std²)``.
+    Parameters
+    ----------
+    commands : (k, 2) the limited commands the wheels were given.
+    poses : (k+1, 3) the true poses.
+    gains : the command gains the estimators will predict with.
+    dt_s : tick (s); window_s : the span of each prediction (s).
     """
-    v, w = commands[:, 0], commands[:, 1]
-    mid = poses[:-1, 2] + 0.5 * w * dt_s
-    G = np.zeros((len(commands), 3, 2))
-    G[:, 0, 0] = dt_s * np.cos(mid)
-    G[:, 1, 0] = dt_s * np.sin(mid)
-    G[:, 0, 1] = -0.5 * v * dt_s * dt_s * np.sin(mid)
-    G[:, 1, 1] = 0.5 * v * dt_s * dt_s * np.cos(mid)
-    G[:, 2, 1] = dt_s
-    M = np.diag(np.square(std))
-    Q = np.mean(G @ M @ G.transpose(0, 2, 1), axis=0)
+    h = max(1, round(window_s / dt_s))
+    starts = range(0, len(commands) - h + 1, max(1, h // 2))  # half-overlapping
+    u = commands * np.asarray(gains)
+    basis = np.empty((len(starts), 3))  # per window: dt * (ticks, sum v², sum w²)
+    along = np.empty(len(starts))
+    yaw = np.empty(len(starts))
+    for i, s0 in enumerate(starts):
+        seg = u[s0 : s0 + h]
+        end = motion.roll_forward(poses[s0], seg, dt_s)
+        d = poses[s0 + h] - end
+        mid = poses[s0 + h // 2, 2]
+        along[i] = d[0] * math.cos(mid) + d[1] * math.sin(mid)
+        yaw[i] = motion.wrap_angle(float(d[2]))
+        basis[i] = dt_s * np.array([h, float(seg[:, 0] @ seg[:, 0]), float(seg[:, 1] @ seg[:, 1])])
+    fit_along, _ = nnls(basis, along**2)
+    fit_yaw, _ = nnls(basis, yaw**2)
+    pred_along = np.maximum(basis @ fit_along, MIN_FLOOR * h * dt_s)
+    pred_yaw = np.maximum(basis @ fit_yaw, MIN_FLOOR * h * dt_s)
     return ProcessNoise(
-        per_tick=Q,
-        q_xy_m2_per_s=0.5 * float(Q[0, 0] + Q[1, 1]) / dt_s,
-        q_yaw_rad2_per_s=float(Q[2, 2]) / dt_s,
+        alphas=(float(fit_along[1]), float(fit_along[2]), float(fit_yaw[1]), float(fit_yaw[2])),
+        q_xy_m2_per_s=max(float(fit_along[0]), MIN_FLOOR),
+        q_yaw_rad2_per_s=max(float(fit_yaw[0]), MIN_FLOOR),
+        window_s=h * dt_s,
+        windows=len(starts),
+        consistency=(
+            float(np.sum(along**2) / np.sum(pred_along)),
+            float(np.sum(yaw**2) / np.sum(pred_yaw)),
+        ),
     )
 
 
@@ -294,6 +339,7 @@ def calibrate(
     *,
     repeats: int = STEP_REPEATS,
     quiet: bool = False,
+    window_s: float = NOISE_WINDOW_S,
 ) -> Calibration:
     """The step-response test, then UMBMark with the lag it measured, on the configured robot.
 
@@ -310,6 +356,8 @@ def calibrate(
         Times the step test is driven (the disturbance averages out over them).
     quiet : bool
         Turn the plant's disturbance off for the whole calibration.
+    window_s : float
+        The span the process noise is fitted over (s): the feedback delay.
     """
     if runs < 1 or repeats < 1:
         raise ValueError(f"runs and repeats must be >= 1, got {runs}, {repeats}")
@@ -345,7 +393,7 @@ def calibrate(
     return Calibration(
         umbmark=analyse(cw, ccw, side_m, cfg.robot, radius_scale=scale),
         response=response,
-        noise=process_noise(commands, poses, std, rc.dt_s),
+        noise=process_noise(commands, poses, (scale, g_w), rc.dt_s, window_s),
         quiet=quiet,
     )
 
@@ -397,10 +445,13 @@ def report(cal: Calibration, cfg: RunConfig) -> str:
     lines += [
         f"residual std per tick: linear {r.linear_residual_std_mps:.3e} m/s, "
         f"angular {r.angular_residual_std_radps:.3e} rad/s",
-        "Q = G M G^T per tick (mean over the test):",
-        *(f"  [{'  '.join(f'{x:10.3e}' for x in rw)}]" for rw in q.per_tick),
-        f"isotropic equivalent: q_xy_m2_per_s = {q.q_xy_m2_per_s:.3e}, "
+        f"velocity noise over {q.window_s:g} s windows ({q.windows} fitted), "
+        "S_v = a1 v^2 + a2 w^2, S_w = a3 v^2 + a4 w^2:",
+        "  a1 = {:.3e} s, a2 = {:.3e} m^2 s, a3 = {:.3e} s/m^2, a4 = {:.3e} s".format(*q.alphas),
+        f"  floor q_xy_m2_per_s = {q.q_xy_m2_per_s:.3e}, "
         f"q_yaw_rad2_per_s = {q.q_yaw_rad2_per_s:.3e}",
+        f"  squared errors over fitted variances: along {q.consistency[0]:.2f}, "
+        f"yaw {q.consistency[1]:.2f} (1: consistent)",
     ]
     return "\n".join(lines)
 
@@ -418,17 +469,25 @@ def calibration_toml(cal: Calibration, cfg: RunConfig) -> str:
             f"wheels {u.estimate.left_diameter_m * 1e3:.3f} / "
             f"{u.estimate.right_diameter_m * 1e3:.3f} mm, wheelbase "
             f"{u.estimate.wheelbase_m * 1e3:.3f} mm); radius scale {r.radius_scale:.6f}.",
-            f"# Residual std per tick: {r.linear_residual_std_mps:.6e} m/s, "
-            f"{r.angular_residual_std_radps:.6e} rad/s; Q below is the isotropic",
-            "# equivalent of G M G^T (the mean of its diagonal over the test, per second).",
+            f"# The kinematic model's errors over {q.window_s:g} s windows of the step test, "
+            "fitted as velocity",
+            "# noise (Q = floor + G M G^T; [estimator] velocity_noise in config/default.toml);",
+            f"# squared error over fitted variance: along {q.consistency[0]:.2f}, "
+            f"yaw {q.consistency[1]:.2f}.",
+            f"# Step-response gains: g_v = {r.linear_gain:.6f}, g_w = {r.angular_gain:.6f}; "
+            "the linear gain below is",
+            "# the radius scale (path lengths), the same settled gain without the floor's "
+            "disturbance in it.",
             "[estimator]",
             f"q_xy_m2_per_s = {q.q_xy_m2_per_s:.6e}",
             f"q_yaw_rad2_per_s = {q.q_yaw_rad2_per_s:.6e}",
+            "velocity_noise = [{}]".format(", ".join(f"{a:.6e}" for a in q.alphas)),
+            f"command_gains = [{r.radius_scale:.6f}, {r.angular_gain:.6f}]",
             "",
             "[estimator.dynamics]",
             'source = "calibration"',
             f"lag_s = {r.lag_s:.6f}",
-            f"linear_gain = {r.linear_gain:.6f}",
+            f"linear_gain = {r.radius_scale:.6f}",
             f"angular_gain = {r.angular_gain:.6f}",
             "",
         ]

@@ -20,6 +20,7 @@ from remote_site.calibrate import (
     calibrate,
     calibration_toml,
     fit_response,
+    process_noise,
     true_values,
 )
 from remote_site.umbmark import relative_error
@@ -102,6 +103,30 @@ def test_the_fit_recovers_a_synthetic_first_order_response() -> None:
     assert np.max(np.abs(res)) < 1e-4
 
 
+def test_the_noise_fit_recovers_known_velocity_noise() -> None:
+    """A robot whose speeds carry white noise of known densities (linear
+    a1 v², yaw rate a4 w²), driven through steps: the fit over 0.1 s windows
+    finds both within 25 %, nothing where there is none, and the errors
+    consistent with it."""
+    from estimator import motion
+
+    dt, a1, a4 = 0.002, 4e-3, 2e-3
+    rng = np.random.default_rng(8)
+    u = np.zeros((60000, 2))
+    u[:30000, 0] = np.repeat(rng.choice([0.0, 0.25, 0.5], 30), 1000)
+    u[30000:, 1] = np.repeat(rng.choice([0.0, -0.5, 0.5], 30), 1000)
+    poses = np.zeros((len(u) + 1, 3))
+    for k in range(len(u)):
+        v = u[k, 0] * (1 + rng.normal(0.0, np.sqrt(a1 / dt)))
+        w = u[k, 1] * (1 + rng.normal(0.0, np.sqrt(a4 / dt)))
+        poses[k + 1] = motion.step(poses[k], np.array([v, w]), dt)
+    q = process_noise(u, poses, (1.0, 1.0), dt, 0.1)
+    assert q.alphas[0] == pytest.approx(a1, rel=0.25)
+    assert q.alphas[3] == pytest.approx(a4, rel=0.25)
+    assert q.alphas[1] < 0.1 * a1 and q.alphas[2] < 0.1 * a4
+    assert q.consistency == pytest.approx((1.0, 1.0), abs=0.2)
+
+
 def test_body_speeds_invert_the_motion_model() -> None:
     from estimator import motion
 
@@ -125,7 +150,12 @@ def test_the_calibration_file_sets_the_estimator(
     assert loaded.q_yaw_rad2_per_s == pytest.approx(cal.noise.q_yaw_rad2_per_s, rel=1e-5)
     assert loaded.dynamics.source == "calibration"
     assert loaded.dynamics.lag_s == pytest.approx(cal.response.lag_s, rel=1e-5)
-    assert loaded.dynamics.linear_gain == pytest.approx(cal.response.linear_gain, rel=1e-5)
+    assert loaded.velocity_noise == pytest.approx(cal.noise.alphas, rel=1e-5)
+    assert loaded.command_gains == pytest.approx(
+        (cal.response.radius_scale, cal.response.angular_gain), rel=1e-5
+    )
+    # The settled linear gain is the radius scale, measured without the floor's pull.
+    assert loaded.dynamics.linear_gain == pytest.approx(cal.response.radius_scale, rel=1e-5)
     assert loaded.dynamics.angular_gain == pytest.approx(cal.response.angular_gain, rel=1e-5)
     default = load_config().estimator
     assert default.calibration == "" and default.dynamics.source != "calibration"
