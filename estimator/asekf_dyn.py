@@ -82,6 +82,12 @@ class AsEkfDyn(AsEkf):
         P[: self._s0, : self._s0] = self._P
         P[self._s0 :, self._s0 :] = np.diag(p0s)
         self._P = P
+        # Per ring position, the rows a predict reads (the newest clone) or
+        # writes (the new one): the clone's three, then the extra states'; and
+        # their block of P as fancy indices. Built once: np.r_ and np.ix_ cost
+        # more than the rest of a predict's index work.
+        self._active = [np.r_[3 * b : 3 * b + 3, self._s0 : n] for b in range(self._m)]
+        self._active_block = [np.ix_(a, a) for a in self._active]
 
     @property
     def speeds(self) -> np.ndarray:
@@ -98,24 +104,25 @@ class AsEkfDyn(AsEkf):
     def _predict(self, u: np.ndarray, dt_s: float) -> None:
         old = self._head
         new = (old + 1) % self._m
-        o, k, s0 = 3 * old, 3 * new, self._s0
+        k, s0 = 3 * new, self._s0
         xn, sn, J = dynamics.response_step(self._X[old], self._s, u, dt_s, self.params)
         P = self._P
         # The active rows (the newest clone and the extra states) move through J;
         # the new clone overwrites the oldest one's rows and columns, the extra
         # states overwrite their own (rows were gathered into a copy first).
-        idx = np.r_[o : o + 3, s0 : s0 + self._e]
+        idx = self._active[old]
         act = P[idx, :]
         rows = J @ act
-        top = J @ act[:, idx] @ J.T
+        # J act_idx J^T, with J act_idx taken from the rows just computed (the
+        # same products).
+        top = rows[:, idx] @ J.T
         top[:3, :3] += self.Q
         top[3:, 3:] += self.Qs
         P[k : k + 3, :] = rows[:3]
         P[s0:, :] = rows[3:]
         P[:, k : k + 3] = rows[:3].T
         P[:, s0:] = rows[3:].T
-        new_idx = np.r_[k : k + 3, s0 : s0 + self._e]
-        P[np.ix_(new_idx, new_idx)] = 0.5 * (top + top.T)
+        P[self._active_block[new]] = 0.5 * (top + top.T)
         self._X[new] = xn
         self._s = sn
         self._head = new

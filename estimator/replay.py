@@ -42,6 +42,14 @@ class ReplayEkf(EstimatorBase):
     slower. The model is the one of :mod:`estimator.motion` (mid-point unicycle
     step and its Jacobian), spelled out.
 
+    Covariances are kept lazily, as :class:`~estimator.replay_dyn.ReplayDynEkf`
+    keeps them: a replay needs them only up to the newest tick that has a
+    measurement, and rolls the state alone after it; the later ticks'
+    covariances are computed when something asks for them (:meth:`_cov_upto`),
+    by the same steps from the same states, so they are the numbers an eager
+    replay would hold. A known-lag stream then costs one covariance step a tick
+    instead of one per tick of lag.
+
     Parameters
     ----------
     x0 : (3,) initial state; P0, Q, R : (3, 3) covariances (Q per tick).
@@ -82,6 +90,10 @@ class ReplayEkf(EstimatorBase):
         # Before tick 0 the robot sat at x0 (as the AS-EKF's fully correlated
         # clones assume): a measurement of then is a measurement of tick 0.
         self._tick = 0
+        #: Newest tick whose covariance is exact (see :meth:`_cov_upto`).
+        self._valid = 0
+        #: Newest tick a kept measurement was taken at (-1: none yet).
+        self._newest_meas = -1
 
     @property
     def x(self) -> np.ndarray:
@@ -89,6 +101,7 @@ class ReplayEkf(EstimatorBase):
 
     @property
     def P(self) -> np.ndarray:
+        self._cov_upto(self._tick)
         return _full(self._Ps[self._tick % self._m])
 
     def estimate_at(self, lag_steps: int) -> np.ndarray:
@@ -97,17 +110,24 @@ class ReplayEkf(EstimatorBase):
             raise ValueError(f"lag {lag_steps} outside 0..{self.N}")
         return np.array(self._xs[(self._tick - lag_steps) % self._m])
 
-    def _step(
-        self, x: tuple[float, float, float], P: Sym, u: tuple[float, float]
-    ) -> tuple[tuple[float, float, float], Sym]:
-        """One predict: :func:`motion.step` and ``F P F^T + Q`` with ``F`` of
-        :func:`motion.jacobian` (identity but for F[0,2] = a, F[1,2] = b)."""
+    def _move(
+        self, x: tuple[float, float, float], u: tuple[float, float]
+    ) -> tuple[tuple[float, float, float], float, float]:
+        """The state after one :func:`motion.step`, and the two entries of its
+        Jacobian that are not those of the identity, ``a = F[0,2]`` and
+        ``b = F[1,2]`` (:func:`motion.jacobian`)."""
         v, w = u
         dt = self._dt_s
         mid = x[2] + 0.5 * w * dt
         c, s = math.cos(mid), math.sin(mid)
         a, b = -v * dt * s, v * dt * c
-        xn = (x[0] + b, x[1] - a, motion.wrap_angle(x[2] + w * dt))
+        return (x[0] + b, x[1] - a, motion.wrap_angle(x[2] + w * dt)), a, b
+
+    def _step(
+        self, x: tuple[float, float, float], P: Sym, u: tuple[float, float]
+    ) -> tuple[tuple[float, float, float], Sym]:
+        """One predict: :meth:`_move` and ``F P F^T + Q``."""
+        xn, a, b = self._move(x, u)
         P00, P01, P02, P11, P12, P22 = P
         q = self._q
         Pn = (
@@ -123,39 +143,69 @@ class ReplayEkf(EstimatorBase):
     def _measure(
         self, x: tuple[float, float, float], P: Sym, z: tuple[float, float, float]
     ) -> tuple[tuple[float, float, float], Sym]:
-        """EKF update with H = I: ``K = P S^-1``, ``P -= K P`` (kept symmetric)."""
+        """EKF update with H = I: ``K = P S^-1``, ``P -= K P`` (kept symmetric).
+
+        Written out entry by entry (``S^-1`` by its cofactors over the
+        determinant): this runs once per kept measurement per replay, the
+        innermost loop of the filter."""
+        P0, P1, P2, P3, P4, P5 = P
         r = self._r
-        a, b, c, d, e, f = (P[i] + r[i] for i in range(6))  # S = P + R
+        a, b, c = P0 + r[0], P1 + r[1], P2 + r[2]  # S = P + R
+        d, e, f = P3 + r[3], P4 + r[4], P5 + r[5]
         A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
         D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
         det = a * A + b * B + c * C
-        si = ((A, B, C), (B, D, E), (C, E, F))
-        p = ((P[0], P[1], P[2]), (P[1], P[3], P[4]), (P[2], P[4], P[5]))
-        K = [[sum(p[i][k] * si[k][j] for k in range(3)) / det for j in range(3)] for i in range(3)]
-        y = (z[0] - x[0], z[1] - x[1], motion.wrap_angle(z[2] - x[2]))
+        # K = P S^-1, row by row (P and S^-1 are symmetric).
+        K00 = (P0 * A + P1 * B + P2 * C) / det
+        K01 = (P0 * B + P1 * D + P2 * E) / det
+        K02 = (P0 * C + P1 * E + P2 * F) / det
+        K10 = (P1 * A + P3 * B + P4 * C) / det
+        K11 = (P1 * B + P3 * D + P4 * E) / det
+        K12 = (P1 * C + P3 * E + P4 * F) / det
+        K20 = (P2 * A + P4 * B + P5 * C) / det
+        K21 = (P2 * B + P4 * D + P5 * E) / det
+        K22 = (P2 * C + P4 * E + P5 * F) / det
+        y0, y1, y2 = z[0] - x[0], z[1] - x[1], motion.wrap_angle(z[2] - x[2])
         xn = (
-            x[0] + K[0][0] * y[0] + K[0][1] * y[1] + K[0][2] * y[2],
-            x[1] + K[1][0] * y[0] + K[1][1] * y[1] + K[1][2] * y[2],
-            motion.wrap_angle(x[2] + K[2][0] * y[0] + K[2][1] * y[1] + K[2][2] * y[2]),
+            x[0] + K00 * y0 + K01 * y1 + K02 * y2,
+            x[1] + K10 * y0 + K11 * y1 + K12 * y2,
+            motion.wrap_angle(x[2] + K20 * y0 + K21 * y1 + K22 * y2),
         )
-
-        def kp(i: int, j: int) -> float:
-            return K[i][0] * p[0][j] + K[i][1] * p[1][j] + K[i][2] * p[2][j]
-
-        Pn = (P[0] - kp(0, 0), P[1] - kp(0, 1), P[2] - kp(0, 2),
-              P[3] - kp(1, 1), P[4] - kp(1, 2), P[5] - kp(2, 2))  # fmt: skip
+        # The upper triangle of P - K P.
+        Pn = (
+            P0 - (K00 * P0 + K01 * P1 + K02 * P2),
+            P1 - (K00 * P1 + K01 * P3 + K02 * P4),
+            P2 - (K00 * P2 + K01 * P4 + K02 * P5),
+            P3 - (K10 * P1 + K11 * P3 + K12 * P4),
+            P4 - (K10 * P2 + K11 * P4 + K12 * P5),
+            P5 - (K20 * P2 + K21 * P4 + K22 * P5),
+        )
         return xn, Pn
+
+    def _cov_upto(self, t: int) -> None:
+        """Make the covariances of ticks up to ``t`` exact: each the predict of
+        the one before (those ticks have no measurement, or a replay would have
+        made them exact)."""
+        m = self._m
+        while self._valid < t:
+            prev = self._valid % m
+            _, P = self._step(self._xs[prev], self._Ps[prev], self._us[prev])
+            self._valid += 1
+            self._Ps[self._valid % m] = P
 
     def _predict(self, u: np.ndarray, dt_s: float) -> None:
         m = self._m
         cur = self._tick % m
         ut = (float(u[0]), float(u[1]))
         self._us[cur] = ut
-        x, P = self._step(self._xs[cur], self._Ps[cur], ut)
         self._tick += 1
         nxt = self._tick % m
-        self._xs[nxt], self._Ps[nxt] = x, P
+        self._xs[nxt] = self._move(self._xs[cur], ut)[0]
         self._meas[nxt] = []
+        # The oldest kept covariance must stay usable (the ring is about to
+        # overwrite the tick before it): keep the exact ones within the buffer
+        # when no measurement comes for a long time.
+        self._cov_upto(self._tick - (m - 2))
 
     def _fuse(self, zs: np.ndarray, lags: list[int]) -> int:
         fused = 0
@@ -164,31 +214,58 @@ class ReplayEkf(EstimatorBase):
             t = max(self._tick - lag, 0)
             s = t % self._m
             # Gate against the estimate of that tick as it stands now.
+            self._cov_upto(t)
             xt = np.array(self._xs[s])
             if not self._gate(motion.residual(z, xt), _full(self._Ps[s]) + self.R):
                 continue
             self._meas[s].append((float(z[0]), float(z[1]), float(z[2])))
             earliest = min(earliest, t)
+            self._newest_meas = max(self._newest_meas, t)
             fused += 1
         if fused:
             self._replay_from(earliest)
         return fused
 
     def _replay_from(self, t0: int) -> None:
-        """Re-filter ticks t0..now with every measurement kept for them."""
+        """Re-filter ticks t0..now with every measurement kept for them: with
+        covariances up to the newest tick that has a measurement, the state
+        alone after it (see the class notes)."""
         m = self._m
+        # Every kept measurement is of a tick still in the buffer (a slot's list
+        # is emptied when the ring reuses it), and the one just kept is of t0 or
+        # later, so this is the newest tick in t0..now with a measurement.
+        last = self._newest_meas
         if t0 > 0:
+            self._cov_upto(t0 - 1)
             prev = (t0 - 1) % m
             x, P = self._step(self._xs[prev], self._Ps[prev], self._us[prev])
         else:
             x, P = self._x0, self._P0
-        for t in range(t0, self._tick + 1):
+        for t in range(t0, last + 1):
             s = t % m
             if t > t0:
                 x, P = self._step(x, P, self._us[(t - 1) % m])
             for z in self._meas[s]:
                 x, P = self._measure(x, P, z)
             self._xs[s], self._Ps[s] = x, P
+        self._valid = last
+        self._roll(x, last + 1)
+
+    def _roll(self, x: tuple[float, float, float], t0: int) -> None:
+        """Roll the state alone from ``x`` (the posterior of tick ``t0 - 1``)
+        through ticks t0..now, storing each. :meth:`_move`'s arithmetic (the same
+        operations, so the same numbers) written inline: this is the replay's
+        hottest loop, and a call per tick would cost a third more."""
+        m, dt, us, xs = self._m, self._dt_s, self._us, self._xs
+        cos, sin, wrap = math.cos, math.sin, motion.wrap_angle
+        x0, x1, x2 = x
+        for t in range(t0, self._tick + 1):
+            v, w = us[(t - 1) % m]
+            mid = x2 + 0.5 * w * dt
+            x0 += v * dt * cos(mid)
+            x1 += v * dt * sin(mid)
+            x2 = wrap(x2 + w * dt)
+            xs[t % m] = (x0, x1, x2)
 
 
 class _NewestMeasurement(EstimatorBase):

@@ -32,7 +32,7 @@ import tempfile
 import time
 import tomllib
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from operator_site.estimators import make_estimators
+from operator_site.estimators import make_estimators, resolve_horizon
 from operator_site.metrics import pose_errors
 from operator_site.paths import raster_path
 from tp_common import jsonio
@@ -503,83 +503,105 @@ def _moving_mean(x: np.ndarray, w: int) -> np.ndarray:
     return out
 
 
-def write_figures(
-    out: Path, exp: Experiment, outcomes: dict[str, RunOutcome], results: dict[str, Any]
-) -> list[str]:
-    """PNG figures: moving-mean error (as the paper's Figs 6, 9, 12), trajectories,
-    and RMSE against the swept value. Returns the file names."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    files = []
+def _figure_colors() -> dict[str, str]:
     from operator_site.display import COLORS  # rerun is imported only when drawing
 
     # The display's colours, but replay's light grey would vanish on white paper.
     colors = {n: "#{:02x}{:02x}{:02x}".format(*c) for n, c in COLORS.items()}
     colors["replay"] = "#444444"
-    for name, oc in outcomes.items():
-        fig, ax = plt.subplots(figsize=(8, 4), dpi=110)
-        for n in ("ekf", "asekf"):
-            if n in oc.errors_mm:
-                ax.plot(
-                    _moving_mean(oc.errors_mm[n], exp.moving_mean_steps),
-                    label=LABELS[n],
-                    color=colors[n],
-                )
-        ax.set_xlabel("time step")
-        ax.set_ylabel(f"moving-mean position error (mm, {exp.moving_mean_steps} steps)")
-        ax.set_title(f"{results[name]['label']}: EKF vs AS-EKF (seed 0)")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fname = f"fig_{name}_moving_mean.png"
-        fig.tight_layout()
-        fig.savefig(out / fname)
-        plt.close(fig)
-        files.append(fname)
-        fig, ax = plt.subplots(figsize=(6, 5), dpi=110)
-        ax.plot(oc.traj.truth[:, 0], oc.traj.truth[:, 1], color="#28c850", lw=2.5, label="truth")
-        for n in ("measured", "ekf", "asekf"):
-            if n in oc.tracks:
-                ax.plot(
-                    oc.tracks[n][:, 0], oc.tracks[n][:, 1], color=colors[n], lw=1, label=LABELS[n]
-                )
-        ax.set_aspect("equal")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_title(f"{results[name]['label']}: trajectories (seed 0)")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-        fname = f"fig_{name}_trajectory.png"
-        fig.tight_layout()
-        fig.savefig(out / fname)
-        plt.close(fig)
-        files.append(fname)
-    if exp.sweep_key is not None:
-        fig, ax = plt.subplots(figsize=(8, 5), dpi=110)
-        base_names = sorted({n.split("@")[0] for n in results})
-        for bname in base_names:
-            scs = [sc for n, sc in results.items() if n.split("@")[0] == bname]
-            xs = [sc["sweep_value"] for sc in scs]
-            for n in exp.estimators:
-                ys = [sc["estimators"][n]["rmse_mm"]["mean"] for sc in scs]
-                es = [sc["estimators"][n]["rmse_mm"]["std"] for sc in scs]
-                label = LABELS.get(n, n) + (f" ({bname})" if len(base_names) > 1 else "")
-                ax.errorbar(
-                    xs, ys, yerr=es, marker="o", capsize=3, label=label, color=colors.get(n)
-                )
-        ax.set_xlabel(exp.sweep_key)
-        ax.set_ylabel("position RMSE (mm), mean ± std over seeds")
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8)
-        ax.set_title(f"{exp.name}: RMSE against {exp.sweep_key}")
-        fig.tight_layout()
-        fig.savefig(out / "fig_sweep.png")
-        plt.close(fig)
-        files.append("fig_sweep.png")
+    return colors
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def write_scenario_figures(
+    out: Path, exp: Experiment, name: str, label: str, oc: RunOutcome
+) -> list[str]:
+    """PNG figures of one scenario's run ``oc`` (seed 0): moving-mean error (as the
+    paper's Figs 6, 9, 12) and trajectories. Returns the file names."""
+    plt = _pyplot()
+    colors = _figure_colors()
+    files = []
+    fig, ax = plt.subplots(figsize=(8, 4), dpi=110)
+    for n in ("ekf", "asekf"):
+        if n in oc.errors_mm:
+            ax.plot(
+                _moving_mean(oc.errors_mm[n], exp.moving_mean_steps),
+                label=LABELS[n],
+                color=colors[n],
+            )
+    ax.set_xlabel("time step")
+    ax.set_ylabel(f"moving-mean position error (mm, {exp.moving_mean_steps} steps)")
+    ax.set_title(f"{label}: EKF vs AS-EKF (seed 0)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fname = f"fig_{name}_moving_mean.png"
+    fig.tight_layout()
+    fig.savefig(out / fname)
+    plt.close(fig)
+    files.append(fname)
+    fig, ax = plt.subplots(figsize=(6, 5), dpi=110)
+    ax.plot(oc.traj.truth[:, 0], oc.traj.truth[:, 1], color="#28c850", lw=2.5, label="truth")
+    for n in ("measured", "ekf", "asekf"):
+        if n in oc.tracks:
+            ax.plot(oc.tracks[n][:, 0], oc.tracks[n][:, 1], color=colors[n], lw=1, label=LABELS[n])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{label}: trajectories (seed 0)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fname = f"fig_{name}_trajectory.png"
+    fig.tight_layout()
+    fig.savefig(out / fname)
+    plt.close(fig)
+    files.append(fname)
     return files
+
+
+def write_sweep_figure(out: Path, exp: Experiment, results: dict[str, Any]) -> list[str]:
+    """The PNG figure of RMSE against the swept value (none without a sweep).
+    Returns the file names."""
+    if exp.sweep_key is None:
+        return []
+    plt = _pyplot()
+    colors = _figure_colors()
+    fig, ax = plt.subplots(figsize=(8, 5), dpi=110)
+    base_names = sorted({n.split("@")[0] for n in results})
+    for bname in base_names:
+        scs = [sc for n, sc in results.items() if n.split("@")[0] == bname]
+        xs = [sc["sweep_value"] for sc in scs]
+        for n in exp.estimators:
+            ys = [sc["estimators"][n]["rmse_mm"]["mean"] for sc in scs]
+            es = [sc["estimators"][n]["rmse_mm"]["std"] for sc in scs]
+            label = LABELS.get(n, n) + (f" ({bname})" if len(base_names) > 1 else "")
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=label, color=colors.get(n))
+    ax.set_xlabel(exp.sweep_key)
+    ax.set_ylabel("position RMSE (mm), mean ± std over seeds")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{exp.name}: RMSE against {exp.sweep_key}")
+    fig.tight_layout()
+    fig.savefig(out / "fig_sweep.png")
+    plt.close(fig)
+    return ["fig_sweep.png"]
+
+
+def write_scenario_outputs(out: Path, exp: Experiment, sc: Scenario, oc: RunOutcome) -> list[str]:
+    """A scenario's own outputs from its seed-0 run ``oc``: the .rrd recording, the
+    trajectory CSV and the two figures. Returns the file names."""
+    write_rrd(out / f"{sc.name}.rrd", sc.name, oc)
+    write_trajectory(out / f"trajectory_{sc.name}.csv", oc.traj)
+    figures = write_scenario_figures(out, exp, sc.name, sc.label, oc)
+    return [f"{sc.name}.rrd", f"trajectory_{sc.name}.csv", *figures]
 
 
 def write_rrd(path: Path, name: str, oc: RunOutcome) -> None:
@@ -649,6 +671,8 @@ def _one_blas_thread() -> None:
 
 #: Per scenario, per seed: each estimator's metrics.
 PerSeed = dict[str, list[dict[str, dict[str, float]]]]
+#: Called with a scenario and its seed-0 run as soon as that run is done.
+OnFirst = Callable[[Scenario, RunOutcome], None]
 
 
 def _run_live(
@@ -656,11 +680,12 @@ def _run_live(
     jobs: list[tuple[Scenario, int]],
     tmp: Path,
     per_seed: PerSeed,
-    first: dict[str, RunOutcome],
+    on_first: OnFirst,
     progress: Progress,
 ) -> dict[str, list[float]]:
     """Run the live jobs one at a time (the three processes need the machine);
-    fill ``per_seed`` and ``first``; the AS-EKF RMSE offline on each live trajectory."""
+    fill ``per_seed``, hand each seed-0 run (offline on its live trajectory) to
+    ``on_first``; the AS-EKF RMSE offline on each live trajectory."""
     live_offline: dict[str, list[float]] = {}
     for sc, seed in jobs:
         metrics, traj_csv = run_live(exp, sc, seed, tmp)
@@ -670,9 +695,33 @@ def _run_live(
         )
         per_seed[sc.name][seed] = metrics
         if seed == 0:
-            first[sc.name] = replayed
+            on_first(sc, replayed)
         progress.step(f"{sc.name} seed {seed}")
     return live_offline
+
+
+def _job_cost(sc: Scenario, recorded: Trajectory | None) -> int:
+    """A relative cost of one offline run of ``sc``, for scheduling: its ticks
+    times the augmented filters' horizon (their work a tick grows with it)."""
+    cfg = sc.cfg
+    if recorded is None:
+        dt = 1.0 / cfg.remote.rate_hz
+        ticks = len(raster_path(cfg.operator.raster, cfg.robot, dt).commands)
+    else:
+        dt, ticks = recorded.dt_s, len(recorded.commands)
+    delay = cfg.channel.downlink.delay.build()
+    return ticks * (resolve_horizon(cfg.estimator, delay.cdf, 1.0 / dt) + 1)
+
+
+def _schedule(
+    jobs: list[tuple[Scenario, int]], recorded: Trajectory | None
+) -> list[tuple[Scenario, int]]:
+    """The offline jobs in the order the pool starts them: every scenario's seed
+    0 first (its recording and figures are then written while the other runs
+    go on), each group longest first (so the pool does not end on a long run
+    with the other workers idle)."""
+    cost = {sc.name: _job_cost(sc, recorded) for sc, _ in jobs}
+    return sorted(jobs, key=lambda job: (job[1] != 0, -cost[job[0].name]))
 
 
 def _run_offline(
@@ -680,27 +729,35 @@ def _run_offline(
     jobs: list[tuple[Scenario, int]],
     recorded: Trajectory | None,
     per_seed: PerSeed,
-    first: dict[str, RunOutcome],
+    on_first: OnFirst,
     progress: Progress,
 ) -> None:
-    """Run the offline jobs, one process per core; fill ``per_seed`` and ``first``.
+    """Run the offline jobs, one process per core, in the order of :func:`_schedule`;
+    fill ``per_seed`` and hand each seed-0 run to ``on_first`` as it arrives (in
+    this process, while the workers go on).
 
     Offline runs are independent and deterministic: each draws from its own
     (seed, scenario) generator, so the results do not depend on how the runs
-    are spread over the workers."""
+    are spread over the workers or in which order."""
     workers = max(1, min(len(jobs), os.cpu_count() or 1))
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_one_blas_thread) as pool:
         futures = {
-            pool.submit(run_offline, exp, sc, seed, recorded): (sc, seed) for sc, seed in jobs
+            pool.submit(run_offline, exp, sc, seed, recorded): (sc, seed)
+            for sc, seed in _schedule(jobs, recorded)
         }
-        for fut in as_completed(futures):
-            sc, seed = futures[fut]
-            oc = fut.result()
-            per_seed[sc.name][seed] = oc.metrics
-            if seed == 0:
-                first[sc.name] = oc
-            progress.step(f"{sc.name} seed {seed}")
+        try:
+            for fut in as_completed(futures):
+                sc, seed = futures[fut]
+                oc = fut.result()
+                per_seed[sc.name][seed] = oc.metrics
+                if seed == 0:
+                    on_first(sc, oc)
+                progress.step(f"{sc.name} seed {seed}")
+        except BaseException:
+            # Leaving the pool waits for its jobs: only for the running ones.
+            pool.shutdown(cancel_futures=True)
+            raise
 
 
 def run_experiment(
@@ -722,13 +779,16 @@ def run_experiment(
     try:
         progress = Progress(len(exp.scenarios) * exp.seeds)
         per_seed: PerSeed = {sc.name: [{} for _ in range(exp.seeds)] for sc in exp.scenarios}
-        first: dict[str, RunOutcome] = {}
         live_offline: dict[str, list[float]] = {}
         jobs = [(sc, seed) for sc in exp.scenarios for seed in range(exp.seeds)]
+
+        def on_first(sc: Scenario, oc: RunOutcome) -> None:
+            write_scenario_outputs(tmp, exp, sc, oc)
+
         if mode == "live":
-            live_offline = _run_live(exp, jobs, tmp, per_seed, first, progress)
+            live_offline = _run_live(exp, jobs, tmp, per_seed, on_first, progress)
         else:
-            _run_offline(exp, jobs, recorded, per_seed, first, progress)
+            _run_offline(exp, jobs, recorded, per_seed, on_first, progress)
         results = aggregate(exp, per_seed)
         report: dict[str, Any] = {
             "schema": 1,
@@ -746,10 +806,7 @@ def run_experiment(
             }
         (tmp / "results.json").write_text(jsonio.dumps(report, indent=2, sort_keys=True) + "\n")
         write_csv(tmp / "results.csv", exp, results)
-        for name, oc in first.items():
-            write_rrd(tmp / f"{name}.rrd", name, oc)
-            write_trajectory(tmp / f"trajectory_{name}.csv", oc.traj)
-        write_figures(tmp, exp, first, results)
+        write_sweep_figure(tmp, exp, results)
         for p in tmp.glob("live-*"):
             if p.is_dir():
                 shutil.rmtree(p)

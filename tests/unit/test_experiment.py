@@ -1,5 +1,6 @@
 """tp-experiment's files on their own: trajectory CSVs round-trip, bad ones name the
-row and column, and an interrupted run leaves nothing half written."""
+row and column, and an interrupted run leaves nothing half written; its offline
+runs: scheduled longest first, each estimator independent of the others."""
 
 from __future__ import annotations
 
@@ -8,8 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from estimator.base import Estimator
+from operator_site.estimators import make_estimators
 from tp_common.trajectory import Trajectory, TrajectoryError, read_trajectory, write_trajectory
 from tp_lab import experiment as ex
+from tp_lab.offline import late_measurements, run_estimators, simulate_trajectory
 
 SMALL = """
 [experiment]
@@ -66,16 +70,51 @@ def test_bad_trajectory_files_name_row_and_column(tmp_path: Path, body: str, mes
     assert message in str(info.value)
 
 
+# A scenario's own outputs are written while the other runs go on; the table's
+# after all of them.
+@pytest.mark.parametrize("writer", ["write_scenario_outputs", "write_csv"])
 def test_an_interrupted_run_leaves_nothing_half_written(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, writer: str
 ) -> None:
     exp = ex.parse_experiment(__import__("tomllib").loads(SMALL.replace("seeds = 2", "seeds = 1")))
 
     def boom(*_a: object, **_k: object) -> None:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ex, "write_figures", boom)
+    monkeypatch.setattr(ex, writer, boom)
     with pytest.raises(KeyboardInterrupt):
         ex.run_experiment(exp, tmp_path / "out")
     assert not (tmp_path / "out").exists()
     assert list(tmp_path.iterdir()) == []  # no temporary directory left behind
+
+
+def test_offline_seed_zero_runs_first_and_longest_first() -> None:
+    """Each scenario's seed 0 starts first (its outputs are written while the rest
+    run); within that, and among the others, the longest runs (the uncertain
+    delay's longer horizon) start first."""
+    exp = ex.parse_experiment(__import__("tomllib").loads(SMALL))
+    jobs = [(sc, seed) for sc in exp.scenarios for seed in range(exp.seeds)]
+    order = [(sc.name, seed) for sc, seed in ex._schedule(jobs, None)]
+    assert order == [("gamma", 0), ("certain", 0), ("gamma", 1), ("certain", 1)]
+
+
+def test_an_estimator_gives_the_same_estimates_run_alone_or_with_the_others() -> None:
+    """run_estimators runs each estimator over the whole trajectory in turn: the
+    estimates must not depend on which others run beside it."""
+    exp = ex.parse_experiment(__import__("tomllib").loads(SMALL))
+    sc = exp.scenarios[1]
+    rng = np.random.default_rng(5)
+    dt = 1.0 / sc.cfg.remote.rate_hz
+    commands = np.column_stack([np.full(600, 0.3), 0.5 * np.sin(np.arange(600) / 40)])
+    traj = simulate_trajectory(commands, dt, rng)
+    delay = sc.cfg.channel.downlink.delay.build()
+    arrivals = late_measurements(traj, delay, rng)
+    names = ["measured", "ekf", "asekf", "asekf_dyn", "asekf_pmf", "replay", "dead_reckoning"]
+
+    def estimators(only: list[str]) -> dict[str, Estimator]:
+        return make_estimators(sc.cfg.estimator, traj.truth[0], dt, delay.cdf, only)
+
+    together = run_estimators(estimators(names), traj, arrivals)
+    for n in names:
+        alone = run_estimators(estimators([n]), traj, arrivals)[n]
+        np.testing.assert_array_equal(alone, together[n], err_msg=n)
