@@ -122,7 +122,18 @@ def velocity_noise(
     alphas : ``(a1, a2, a3, a4)``: a1 (s), a2 (m² s / rad²), a3 (rad² s / m²),
         a4 (s).
     """
-    v, w = float(u[0]), float(u[1])
+    xx, xy, xw, yy, yw, ww = velocity_noise_terms(yaw, float(u[0]), float(u[1]), dt_s, alphas)
+    out = np.array(q, dtype=float)
+    out += np.array([[xx, xy, xw], [xy, yy, yw], [xw, yw, ww]])
+    return out
+
+
+def velocity_noise_terms(
+    yaw: float, v: float, w: float, dt_s: float, alphas: tuple[float, ...]
+) -> tuple[float, float, float, float, float, float]:
+    """``G M Gᵀ`` of :func:`velocity_noise` as the six entries of its upper
+    triangle, ``(xx, xy, xw, yy, yw, ww)``, in plain floats (for filters whose
+    inner loops are written on floats)."""
     a1, a2, a3, a4 = alphas
     mv = (a1 * v * v + a2 * w * w) / dt_s
     mw = (a3 * v * v + a4 * w * w) / dt_s
@@ -131,20 +142,15 @@ def velocity_noise(
     # G = [[dt c, -h s], [dt s, h c], [0, dt]] with h = v dt² / 2.
     h = 0.5 * v * dt_s * dt_s
     a, b = dt_s * c, dt_s * s
-    out = np.array(q, dtype=float)
-    out[0, 0] += mv * a * a + mw * h * h * s * s
-    out[1, 1] += mv * b * b + mw * h * h * c * c
-    xy = mv * a * b - mw * h * h * s * c
-    out[0, 1] += xy
-    out[1, 0] += xy
-    xw = -mw * h * s * dt_s
-    yw = mw * h * c * dt_s
-    out[0, 2] += xw
-    out[2, 0] += xw
-    out[1, 2] += yw
-    out[2, 1] += yw
-    out[2, 2] += mw * dt_s * dt_s
-    return out
+    hh = mw * h * h
+    return (
+        mv * a * a + hh * s * s,
+        mv * a * b - hh * s * c,
+        -mw * h * s * dt_s,
+        mv * b * b + hh * c * c,
+        mw * h * c * dt_s,
+        mw * dt_s * dt_s,
+    )
 
 
 def roll_forward(x: np.ndarray, commands: np.ndarray, dt_s: float) -> np.ndarray:

@@ -56,6 +56,8 @@ class ReplayEkf(EstimatorBase):
     horizon_steps : N, the largest usable lag (ticks).
     dt_s : tick (s), needed to replay the motion model.
     gate_chi2 : Mahalanobis gate on the NIS (0: off).
+    velocity_noise : as :class:`~estimator.asekf.AsEkf`'s: the velocity noise
+        added to ``Q`` through the motion Jacobian each tick.
     """
 
     name = "replay"
@@ -69,9 +71,12 @@ class ReplayEkf(EstimatorBase):
         horizon_steps: int,
         dt_s: float,
         gate_chi2: float = 0.0,
+        velocity_noise: tuple[float, ...] = motion.NO_VELOCITY_NOISE,
     ) -> None:
         super().__init__(max_lag=int(horizon_steps), gate_chi2=gate_chi2)
         self.N = int(horizon_steps)
+        self.velocity_noise = motion.velocity_alphas(velocity_noise)
+        self._vn = self.velocity_noise != motion.NO_VELOCITY_NOISE
         self.Q = np.array(Q, dtype=float)
         self.R = np.array(R, dtype=float)
         self._q = _sym(self.Q)
@@ -130,6 +135,9 @@ class ReplayEkf(EstimatorBase):
         xn, a, b = self._move(x, u)
         P00, P01, P02, P11, P12, P22 = P
         q = self._q
+        if self._vn:
+            vq = motion.velocity_noise_terms(x[2], u[0], u[1], self._dt_s, self.velocity_noise)
+            q = (q[0] + vq[0], q[1] + vq[1], q[2] + vq[2], q[3] + vq[3], q[4] + vq[4], q[5] + vq[5])
         Pn = (
             P00 + 2.0 * a * P02 + a * a * P22 + q[0],
             P01 + a * P12 + b * P02 + a * b * P22 + q[1],

@@ -107,7 +107,7 @@ def make_estimators(
             pmf = pmf_from_cdf(delay_cdf, rate, N)
             est = AsEkfPmf(x0, P0, Q, R, pmf, gate, velocity_noise=vn)
         elif name == "replay":
-            est = ReplayEkf(x0, P0, Q, R, N, dt_s, gate)
+            est = ReplayEkf(x0, P0, Q, R, N, dt_s, gate, vn)
         elif name == "asekf_dyn":
             est = AsEkfDyn(x0, P0, Q, R, N, **dynamics_settings(cfg, dt_s))
         elif name == "replay_dyn":

@@ -170,3 +170,35 @@ def test_the_configured_gains_reach_the_kinematic_filters_only() -> None:
         np.testing.assert_allclose(ests[name].x, scaled, atol=1e-9, err_msg=name)
     assert not np.allclose(ests["asekf_dyn"].x, scaled, atol=1e-4)
     assert np.linalg.norm(nominal[:2] - scaled[:2]) > 0.01
+
+
+def test_the_asekf_matches_replay_on_the_calibrated_model() -> None:
+    """With velocity noise and command gains, the AS-EKF and buffer-and-replay
+    remain the same filter for a known lag up to linearisation (replay stays
+    the reference): the replay evaluates F and Q at the re-filtered heading,
+    the AS-EKF at the heading it had then. Their tracks differ by a small
+    fraction of their error, and their errors by under 2 %."""
+    from estimator import ReplayEkf
+
+    u, truth, z = _noisy_drive(4e-3, 3000, seed=3)
+    Q = motion.process_noise(1e-6, 1e-6, DT)
+    alphas = (4e-3, 1e-4, 2e-3, 4e-4)
+    a = AsEkf(truth[0], P0, Q, R, 40, velocity_noise=alphas)
+    b = ReplayEkf(truth[0], P0, Q, R, 40, DT, velocity_noise=alphas)
+    for f in (a, b):
+        f.set_command_gains(0.97, 0.96)
+    lag = 25
+    ta, tb = np.zeros((len(u), 3)), np.zeros((len(u), 3))
+    for i in range(len(u)):
+        a.predict(u[i], DT)
+        b.predict(u[i], DT)
+        taken = i + 1 - lag
+        if taken >= 0 and taken % 7 == 0:
+            a.update(z[taken], lag, seq=taken)
+            b.update(z[taken], lag, seq=taken)
+        ta[i], tb[i] = a.x, b.x
+    assert a.stats.updates == b.stats.updates > 400
+    err_a = float(np.sqrt(np.mean(np.sum((ta[:, :2] - truth[1:, :2]) ** 2, axis=1))))
+    err_b = float(np.sqrt(np.mean(np.sum((tb[:, :2] - truth[1:, :2]) ** 2, axis=1))))
+    assert abs(err_a - err_b) <= 0.02 * err_b, (err_a, err_b)
+    assert float(np.max(np.hypot(*(ta[:, :2] - tb[:, :2]).T))) < 0.1 * err_b
