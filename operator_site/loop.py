@@ -120,6 +120,18 @@ class Event:
 
 
 @dataclass(frozen=True)
+class LinkStatus:
+    """What the link status panel says."""
+
+    #: The robot's liveliness token is there (it obeys commands).
+    alive: bool
+    #: No pose for ``feedback_timeout_s``: the display shows a prediction only.
+    feedback_lost: bool
+    #: Time since the newest pose arrived (s).
+    feedback_age_s: float
+
+
+@dataclass(frozen=True)
 class DisplayFrame:
     """One frame of the predictive display."""
 
@@ -132,8 +144,9 @@ class DisplayFrame:
     people_xy: np.ndarray | None
     #: Plot points: (entity, value) (mm, ms, %, NIS).
     scalars: tuple[tuple[str, float], ...]
-    #: The link status panel (markdown).
+    #: The link status panel (markdown), and what it says.
     status: str
+    link: LinkStatus
 
 
 @dataclass(frozen=True)
@@ -597,16 +610,25 @@ class OperatorLoop:
         scalars.append(("delays/uplink", self.timeline.last_delay_s * 1e3))
         scalars.append(("loss/downlink", link.downlink_loss() * 100.0))
         scalars.append(("nis/asekf", self.ctl.stats.last_nis))
-        return DisplayFrame(poses, cov, people_xy, tuple(scalars), self._status_text())
+        status = self._link_status()
+        return DisplayFrame(
+            poses, cov, people_xy, tuple(scalars), self._status_text(status), status
+        )
 
-    def _status_text(self) -> str:
-        """The link status panel (markdown)."""
+    def _link_status(self) -> LinkStatus:
+        """The link's state now, for the status panel."""
         link, age_s = self.link, self._age_s
-        if link.alive and not link.robot_gone:
+        lost = link.feedback_lost or age_s > self.cfg.operator.feedback_timeout_s
+        return LinkStatus(link.alive and not link.robot_gone, lost, age_s)
+
+    def _status_text(self, status: LinkStatus) -> str:
+        """The link status panel (markdown)."""
+        age_s = status.feedback_age_s
+        if status.alive:
             robot = "**robot: alive**"
         else:
             robot = "**ROBOT GONE: commands stopped**"
-        if link.feedback_lost or age_s > self.cfg.operator.feedback_timeout_s:
+        if status.feedback_lost:
             feedback = f"**FEEDBACK LOST**: no pose for {age_s * 1e3:.0f} ms; predicting"
         else:
             feedback = f"feedback: newest pose arrived {age_s * 1e3:.0f} ms ago"
@@ -659,6 +681,7 @@ __all__ = [
     "DisplayFrame",
     "Event",
     "Image",
+    "LinkStatus",
     "OperatorLoop",
     "Recorder",
     "TickInput",

@@ -24,6 +24,12 @@ what arrives into it and what it returns out. Decisions made here:
   counted.
 * Malformed messages are dropped and counted per topic (:class:`BadMessages`);
   valid ones are counted too, in ``metrics.json``.
+* With the browser console (``[operator.ui]``, :mod:`operator_site.web`) the
+  loop hands each wake-up's output to it without waiting, and the command
+  source is wrapped in the console's e-stop hold. E-stop messages go out as
+  soon as a page asks, from the console's thread, with the commands' sender id
+  and their own ``seq`` (docs/protocol.md), express and at real-time priority
+  like the commands.
 """
 
 from __future__ import annotations
@@ -36,9 +42,10 @@ import secrets
 import threading
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import zenoh
 
@@ -46,7 +53,7 @@ from operator_site.display import Display
 from operator_site.loop import SAMPLES_KEPT, Arrival, OperatorLoop, TickInput, TickOutput
 from operator_site.metrics import format_table
 from operator_site.report import evaluate, percentiles
-from operator_site.sources import CommandSource, make_source
+from operator_site.sources import CommandSource, EStopHold, make_source
 from operator_site.views import Views
 from tp_common import jsonio
 from tp_common.cli import StopFlag
@@ -59,14 +66,20 @@ from tp_common.wire import (
     BadMessages,
     CameraFrame,
     CmdVel,
+    EStop,
     Keys,
     Pose,
     WireError,
     decode_camera,
     decode_pose,
+    decode_remote_stats,
     decode_truth,
     encode_cmd_vel,
+    encode_estop,
 )
+
+if TYPE_CHECKING:
+    from operator_site.web.server import ConsoleServer
 
 log = logging.getLogger("tp-operator")
 
@@ -237,8 +250,10 @@ class _Station:
         views: Views | None,
         bad: BadMessages,
         command_rate_hz: float,
+        console: ConsoleServer | None = None,
     ) -> None:
         self.run_dir = run_dir
+        self.console = console
         self.inbox = inbox
         self.presence = presence
         self.display = display
@@ -271,6 +286,8 @@ class _Station:
             self.send(out.commands)
             self.timing.record()
         self.draw(out)
+        if self.console is not None:
+            self.console.publish(out)
         self.wakes += 1
         if self._last_wake_ns:
             gap_s = (now_ns - self._last_wake_ns) * 1e-9
@@ -310,6 +327,54 @@ def _sender() -> str:
     return f"operator-{os.getpid()}-{secrets.token_hex(4)}"
 
 
+class _EStops:
+    """The operator's e-stop messages: its sender id, ``seq`` counting up from 0
+    in the order they are sent (the robot orders them by it)."""
+
+    def __init__(self, pub: zenoh.Publisher, sender: str) -> None:
+        self._pub = pub
+        self._sender = sender
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    def send(self, engage: bool) -> None:
+        """Publish an ENGAGE (``True``) or a CLEAR."""
+        with self._lock:
+            msg = EStop(self._seq, time.time_ns(), engage, self._sender)
+            self._seq += 1
+            self._pub.put(encode_estop(msg))
+        log.info("e-stop %s sent (seq %d)", "ENGAGE" if engage else "CLEAR", msg.seq)
+
+
+def _start_console(
+    cfg: RunConfig, session: zenoh.Session, keys: Keys, sender: str, bad: BadMessages
+) -> ConsoleServer:
+    """Serve the browser console; print its address (one line, with the token)."""
+    from operator_site.web.server import ConsoleServer  # aiohttp loads only when served
+
+    pub = session.declare_publisher(
+        keys.out(OPERATOR, "estop"),
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+    )
+    console = ConsoleServer(cfg, _EStops(pub, sender).send, bad)
+    print(f"operator console: {console.start()}", flush=True)
+    return console
+
+
+def _robot_stats(console: ConsoleServer, bad: BadMessages) -> Callable[[zenoh.Sample], None]:
+    """Subscriber callback of the robot's (delayed) stats, for the console."""
+
+    def on_stats(sample: zenoh.Sample) -> None:
+        try:
+            console.note_robot(decode_remote_stats(sample.payload.to_bytes()))
+        except WireError as exc:
+            bad.drop("stats", exc.reason)
+
+    return on_stats
+
+
 def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult | None:
     """The operator's run; ``None`` if the robot never answered."""
     keys = Keys(cfg.zenoh.namespace, cfg.zenoh.robot_id)
@@ -320,7 +385,11 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
     session = open_session(cfg.zenoh, "operator")
     source: CommandSource | None = None
     views: Views | None = None
+    console: ConsoleServer | None = None
+    sender = _sender()
     try:
+        if op.console:
+            console = _start_console(cfg, session, keys, sender, bad)
         subs = [
             session.declare_subscriber(keys.inp(OPERATOR, "pose"), inbox.on_pose),
             session.declare_subscriber(keys.truth, inbox.on_truth),
@@ -335,21 +404,29 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             priority=zenoh.Priority.REAL_TIME,
             express=True,
         )
+        if console is not None:
+            stats = _robot_stats(console, bad)
+            subs.append(session.declare_subscriber(keys.inp(OPERATOR, "stats"), stats))
         first = _first_pose(inbox, stop, keys.inp(OPERATOR, "pose"), op.wait_for_robot_s)
         if first is None:
             return None
         source = make_source(op, cfg.robot, op.command_dt_s)
-        loop = OperatorLoop(cfg, source, first, _sender())
+        if console is not None:
+            source = EStopHold(source)
+            console.attach(source)
+        loop = OperatorLoop(cfg, source, first, sender)
         if op.view_rate_hz > 0:
             views = Views(cfg)
         run_dir = _new_run_dir(Path(op.out_dir))
         display = Display(run_dir / "operator.rrd", cfg.robot, cfg.remote.room, viewer)
         if display.viewer_url:
             print(f"tp-operator: web viewer at {display.viewer_url}", flush=True)
+            if console is not None:
+                console.viewer_url = display.viewer_url
         if views is not None and not views.wait_started(VIEWS_START_TIMEOUT_S):
             log.warning("views: the renderer is not up; no predicted view until it is")
         station = _Station(
-            run_dir, inbox, presence, cmd_pub, display, views, bad, 1.0 / op.command_dt_s
+            run_dir, inbox, presence, cmd_pub, display, views, bad, 1.0 / op.command_dt_s, console
         )
         # Poses that arrived while the run was set up are older than its start:
         # counted as received, not fused.
@@ -375,6 +452,8 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             log.info("stopped by %s after %d ticks", stop.signal_name or "request", loop.ticks)
         return _finish(loop, station)
     finally:
+        if console is not None:
+            console.close()
         if source is not None:
             source.close()
         if views is not None:
@@ -456,6 +535,8 @@ def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
         "dropped_messages": station.bad.summary(),
         "estimator_stats": {k: e.stats.as_dict() for k, e in loop.estimators.items()},
     }
+    if station.console is not None:
+        summary["console"] = station.console.summary()
     metrics_path = station.run_dir / "metrics.json"
     _write_atomic(metrics_path, jsonio.dumps(summary, indent=2))
     return RunResult(station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary)

@@ -6,7 +6,13 @@
   the estimate (the pose where the command sent now will take effect);
 * :class:`KeyboardSource`: teleoperation in a terminal with the keys of ROS's
   ``teleop_twist_keyboard`` (works over SSH: it reads the terminal, not a
-  window system).
+  window system);
+* :class:`WebSource`: teleoperation from the browser console
+  (:mod:`operator_site.web`): the keys, stick or gamepad the page holds.
+
+:class:`EStopHold` wraps any of them for the console's e-stop: while it is
+engaged the source is not asked (a path pauses where it was) and the command
+is zero.
 
 A source is asked for a command only while the robot is there to obey it: when
 the robot is gone the operator sends zeros and does not ask, so a scripted path
@@ -25,6 +31,7 @@ import termios
 import threading
 import time
 import tty
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol, TextIO
 
@@ -313,6 +320,172 @@ class KeyboardSource:
         self._out.flush()
 
 
+class WebSource:
+    """Teleoperation from the browser console: what the driving page holds.
+
+    The page sends its drive axes (linear and angular, each in [-1, 1]: a key is
+    ±1, a stick anything between) whenever they change and again every
+    heartbeat while they are not zero; the console's thread hands them over
+    with :meth:`drive`, and the control loop asks for the command each command
+    tick. The command is the axes times the speed step's fraction of the
+    robot's limits.
+
+    Decisions made here (the deadman rules):
+
+    * Nothing from the page for ``deadman_timeout_s`` (a closed tab, a lost
+      Wi-Fi, a frozen page) and the command is zero at once, without waiting for
+      the robot's own watchdog.
+    * After a stop that the operator did not ask for with the drive controls
+      (the deadman, a change of driver, the page gone, an e-stop and its clear)
+      the source stays at zero until a fresh press: what the page holds then
+      counts only once it has held nothing (every key and the stick released).
+      A key still held, or a stick left deflected, never starts the robot by
+      itself; a new driver's page must first say that it holds nothing.
+
+    Parameters
+    ----------
+    max_linear_mps, max_angular_radps : the robot's limits.
+    speed_steps : fractions of the limits, increasing; the speed steps.
+    start_step : the step at start (an index of ``speed_steps``).
+    deadman_timeout_s : the deadman's timeout (s).
+    clock : monotonic seconds (a test's clock in tests).
+    """
+
+    name = "web"
+
+    def __init__(
+        self,
+        max_linear_mps: float,
+        max_angular_radps: float,
+        speed_steps: tuple[float, ...],
+        start_step: int,
+        deadman_timeout_s: float,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.max_linear_mps = max_linear_mps
+        self.max_angular_radps = max_angular_radps
+        self.speed_steps = speed_steps
+        self._step = start_step
+        self._timeout_s = deadman_timeout_s
+        self._clock = clock
+        self._lock = threading.Lock()
+        #: What the page holds, as it last said (None: not known), and the command's axes.
+        self._held: tuple[float, float] | None = None
+        self._axes = (0.0, 0.0)
+        self._last_s = -math.inf
+        # Armed: the page has held nothing since the last stop, so what it holds
+        # now is a fresh press.
+        self._armed = False
+        #: Times the deadman zeroed a held command.
+        self.deadman_stops = 0
+
+    def drive(self, linear: float, angular: float) -> None:
+        """The page holds ``linear`` and ``angular`` (each clipped to [-1, 1])."""
+        a = (max(-1.0, min(1.0, linear)), max(-1.0, min(1.0, angular)))
+        with self._lock:
+            self._last_s = self._clock()
+            self._held = a
+            if a == (0.0, 0.0):
+                self._armed = True
+            self._axes = a if self._armed else (0.0, 0.0)
+
+    def stop(self, *, new_driver: bool = False) -> None:
+        """Zero now; drive again only on a fresh press: at once if the page holds
+        nothing, else once it has released everything. With ``new_driver`` what
+        the page holds is not known until it says."""
+        with self._lock:
+            if new_driver:
+                self._held = None
+            self._axes = (0.0, 0.0)
+            self._armed = self._held == (0.0, 0.0)
+
+    def step_speed(self, delta: int) -> None:
+        """Move ``delta`` speed steps up (down if negative), within the steps."""
+        with self._lock:
+            self._step = max(0, min(len(self.speed_steps) - 1, self._step + delta))
+
+    @property
+    def step(self) -> int:
+        """The speed step now (an index of :attr:`speed_steps`)."""
+        return self._step
+
+    @property
+    def speeds(self) -> tuple[float, float]:
+        """The full-stick speeds of the step now (m/s, rad/s)."""
+        f = self.speed_steps[self._step]
+        return f * self.max_linear_mps, f * self.max_angular_radps
+
+    @property
+    def waiting_for_release(self) -> bool:
+        """Whether the page must release everything before it drives again."""
+        return not self._armed
+
+    def next(self, pose: np.ndarray) -> tuple[float, float]:
+        with self._lock:
+            a, w = self._axes
+            if (a, w) != (0.0, 0.0) and self._clock() - self._last_s > self._timeout_s:
+                log.warning(
+                    "console: nothing from the driving page for %.0f ms: stopping",
+                    self._timeout_s * 1e3,
+                )
+                self.deadman_stops += 1
+                self._axes, self._armed = (0.0, 0.0), False
+                return 0.0, 0.0
+        v, om = self.speeds
+        return a * v, w * om
+
+    @property
+    def done(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        pass
+
+
+class EStopHold:
+    """A command source the console's e-stop holds.
+
+    Engaged: the command is zero and ``inner`` is not asked (a scripted path
+    pauses where it was, as it does while the robot is gone). Cleared: still
+    zero until :meth:`resume`, so that a clear never restarts the robot by
+    itself (a web source resumes at once: it stays at zero until a fresh
+    press of its own, :class:`WebSource`).
+    """
+
+    def __init__(self, inner: CommandSource) -> None:
+        self.inner = inner
+        self.name = inner.name
+        #: "running", "engaged" or "cleared" (waiting for :meth:`resume`).
+        self.state = "running"
+
+    def engage(self) -> None:
+        """Hold the source: zero from now on."""
+        self.state = "engaged"
+
+    def clear(self) -> None:
+        """Release the e-stop; the source waits for :meth:`resume`, or resumes at
+        once if it is a web source."""
+        if self.state == "engaged":
+            self.state = "running" if isinstance(self.inner, WebSource) else "cleared"
+
+    def resume(self) -> None:
+        """Let a cleared source command again."""
+        if self.state == "cleared":
+            self.state = "running"
+
+    def next(self, pose: np.ndarray) -> tuple[float, float]:
+        if self.state != "running":
+            return 0.0, 0.0
+        return self.inner.next(pose)
+
+    @property
+    def done(self) -> bool:
+        return self.inner.done
+
+    def close(self) -> None:
+        self.inner.close()
+
+
 def _open_terminal() -> TextIO:
     if sys.stdin.isatty():
         return sys.stdin
@@ -338,6 +511,12 @@ def make_source(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandS
             wp.heading_gain_per_s,
             0.5 * robot.max_linear_accel_mps2,
         )
+    if op.source == "web":
+        ui = op.ui
+        return WebSource(
+            robot.max_linear_mps, robot.max_angular_radps, ui.speed_steps, ui.start_step,
+            ui.deadman_timeout_s,
+        )  # fmt: skip
     kb = op.keyboard
     return KeyboardSource(
         kb.linear_mps, kb.angular_radps, robot.max_linear_mps, robot.max_angular_radps,
@@ -347,9 +526,11 @@ def make_source(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandS
 
 __all__ = [
     "CommandSource",
+    "EStopHold",
     "KeyboardSource",
     "PathSource",
     "WaypointSource",
+    "WebSource",
     "make_source",
     "read_waypoints",
 ]

@@ -8,6 +8,8 @@ The tests come in three layers, one folder and one marker each (registered in
 * ``loopback/``: real Zenoh sessions (or servers) inside the test process, on
   loopback;
 * ``process/``: the real console scripts as subprocesses, ended with SIGINT;
+* ``browser/``: the browser console in a real headless Chromium (driven by
+  Playwright) against the real processes; skipped, loudly, without Chromium;
 * ``soak/``: no sockets or subprocesses either, but long (a million steps):
   kept out of the unit layer's inner loop.
 
@@ -30,7 +32,7 @@ from tp_common.config import RunConfig, load_config
 from tp_common.session import free_port, join
 
 #: The layers, lowest first: folder name = marker name.
-LAYERS = ("unit", "loopback", "process", "soak")
+LAYERS = ("unit", "loopback", "process", "browser", "soak")
 _HERE = Path(__file__).resolve().parent
 for _layer in reversed(LAYERS):
     if str(_HERE / _layer) not in sys.path:

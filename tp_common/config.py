@@ -444,7 +444,81 @@ class KeyboardConfig:
 
 
 #: The command sources the operator can drive with.
-COMMAND_SOURCES = ("raster", "waypoints", "keyboard")
+COMMAND_SOURCES = ("raster", "waypoints", "keyboard", "web")
+#: How the console sends the camera frames and the predicted view to a page.
+IMAGE_FORMATS = ("raw", "jpeg")
+
+
+def split_bind(bind: str) -> tuple[str, int]:
+    """The host and port of a ``HOST:PORT`` address (``[::1]:8080`` for IPv6).
+
+    Raises
+    ------
+    ValueError
+        With the reason, when ``bind`` is not such an address.
+    """
+    host, sep, port = bind.rpartition(":")
+    if not sep or not host:
+        raise ValueError("must be HOST:PORT, such as 127.0.0.1:8080")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not host or any(c in host for c in "[]/ "):
+        raise ValueError("must be HOST:PORT, such as 127.0.0.1:8080")
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError("the port must be a number from 0 to 65535 (0: a free port)")
+    return host, int(port)
+
+
+@dataclass(frozen=True)
+class ConsoleConfig:
+    """The browser operator console (``[operator.ui]``), served from the operator
+    process; with ``[operator] source = "web"`` the robot is driven from it."""
+
+    enabled: bool
+    #: ``HOST:PORT`` to listen on; port 0: a free port (the address is printed).
+    bind: str
+    #: How images go to a page: "raw" RGB (no encoding) or "jpeg" (for slow links).
+    image_format: str
+    jpeg_quality: int
+    #: The driving page sent nothing for this long: the command is zero (s).
+    deadman_timeout_s: float
+    #: How often a page repeats a held command (s): its heartbeat.
+    heartbeat_s: float
+    #: Speed steps, as fractions of the robot's limits, and the step at start (from 0).
+    speed_steps: tuple[float, ...]
+    start_step: int
+    #: Pages connected at once; more are refused.
+    max_pages: int
+
+    def validate(self) -> None:
+        try:
+            split_bind(self.bind)
+        except ValueError as exc:
+            raise _FieldError("bind", str(exc)) from None
+        if self.image_format not in IMAGE_FORMATS:
+            raise _FieldError("image_format", f"must be one of {', '.join(IMAGE_FORMATS)}")
+        if not 1 <= self.jpeg_quality <= 95:
+            raise _FieldError("jpeg_quality", "must be from 1 to 95")
+        _positive(self, "deadman_timeout_s", "heartbeat_s", "max_pages")
+        if self.heartbeat_s >= self.deadman_timeout_s:
+            raise _FieldError(
+                "heartbeat_s", f"must be below deadman_timeout_s ({self.deadman_timeout_s:g})"
+            )
+        steps = self.speed_steps
+        if not steps or not all(0.0 < f <= 1.0 for f in steps) or list(steps) != sorted(steps):
+            raise _FieldError("speed_steps", "must be increasing fractions in (0, 1]")
+        if not 0 <= self.start_step < len(steps):
+            raise _FieldError("start_step", f"must index speed_steps (0 to {len(steps) - 1})")
+
+    @property
+    def host(self) -> str:
+        """The host to listen on."""
+        return split_bind(self.bind)[0]
+
+    @property
+    def port(self) -> int:
+        """The port to listen on (0: a free one)."""
+        return split_bind(self.bind)[1]
 
 
 @dataclass(frozen=True)
@@ -467,6 +541,7 @@ class OperatorConfig:
     raster: RasterConfig
     waypoints: WaypointsConfig
     keyboard: KeyboardConfig
+    ui: ConsoleConfig
 
     def validate(self) -> None:
         _positive(self, "rate_hz", "command_rate_hz", "display_rate_hz", "wait_for_robot_s",
@@ -495,6 +570,11 @@ class OperatorConfig:
     def command_dt_s(self) -> float:
         """Time between two commands sent (s): a whole number of ticks."""
         return self.command_every * self.dt_s
+
+    @property
+    def console(self) -> bool:
+        """Whether the browser console is served: asked for, or the source is the page."""
+        return self.ui.enabled or self.source == "web"
 
 
 #: Where the pmf mode's delay pmf comes from.
@@ -875,6 +955,7 @@ __all__ = [
     "BoxConfig",
     "ChannelConfig",
     "ConfigError",
+    "ConsoleConfig",
     "ControlConfig",
     "DelayConfig",
     "EstimatorConfig",
@@ -893,6 +974,7 @@ __all__ = [
     "default_config_path",
     "load_config",
     "parse_config",
+    "split_bind",
     "with_channel_update",
     "with_zenoh_overrides",
 ]
