@@ -120,10 +120,14 @@ def _set_dotted(table: dict[str, Any], key: str, value: Any) -> dict[str, Any]:
     return out
 
 
-def _parse_scenarios(raw: dict[str, Any]) -> tuple[list[Scenario], str | None]:
-    """The scenarios of an experiment file (each swept value its own) and the sweep key."""
+def _parse_scenarios(
+    raw: dict[str, Any], base_dir: Path | None = None
+) -> tuple[list[Scenario], str | None]:
+    """The scenarios of an experiment file (each swept value its own) and the
+    sweep key; a relative ``[base.estimator] calibration`` is taken from
+    ``base_dir``, the experiment file's directory."""
     try:
-        base_table = as_table(parse_config(raw.get("base", {})))
+        base_table = as_table(parse_config(raw.get("base", {}), base_dir=base_dir))
     except ConfigError as exc:
         raise ConfigError(f"base.{exc.key}", exc.value, exc.reason) from None
     scen_raw = raw.get("scenario", [{"name": "default"}])
@@ -217,7 +221,8 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
     window = e.get("moving_mean_steps", 200)
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ConfigError("experiment.moving_mean_steps", window, "must be an integer >= 1")
-    scenarios, sweep_key = _parse_scenarios(raw)
+    here = Path(where)
+    scenarios, sweep_key = _parse_scenarios(raw, here.resolve().parent if here.is_file() else None)
     return Experiment(
         name=str(name),
         seeds=seeds,
