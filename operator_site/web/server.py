@@ -48,7 +48,7 @@ from importlib import resources
 from typing import Any
 from urllib.parse import urlsplit
 
-from aiohttp import WSMsgType, web
+from aiohttp import WebSocketError, WSCloseCode, WSMsgType, web
 
 from operator_site.loop import DisplayFrame, Image, TickOutput
 from operator_site.sources import EStopHold, WebSource
@@ -108,6 +108,13 @@ def _load_static() -> dict[str, tuple[bytes, str]]:
     root = resources.files("operator_site.web").joinpath("static")
     return {path: (root.joinpath(name).read_bytes(), ctype)
             for path, (name, ctype) in STATIC_FILES.items()}  # fmt: skip
+
+
+def _frame_error(exc: BaseException | None) -> str:
+    """Why a page's WebSocket frame was refused, for the counts."""
+    if isinstance(exc, WebSocketError) and exc.code == WSCloseCode.MESSAGE_TOO_BIG:
+        return "message too long"
+    return "bad WebSocket frame"
 
 
 def _resolve(future: asyncio.Future[None]) -> None:
@@ -321,14 +328,14 @@ class ConsoleServer:
                     self._on_text(page, msg.data)
                 elif msg.type == WSMsgType.BINARY:
                     self._bad.drop("console", "binary message")
+                elif msg.type == WSMsgType.ERROR:  # e.g. too long: aiohttp closes the socket
+                    self._bad.drop("console", _frame_error(ws.exception()))
         finally:
             writer.cancel()
             del self._pages[page.id]
             if self._seat.leave(page.id):
                 self._stop_web(new_driver=True)
             self._roles()
-        if ws.close_code == 1009:
-            self._bad.drop("console", "message too long")
         return ws
 
     async def _write(self, page: _Page) -> None:
