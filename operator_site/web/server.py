@@ -91,6 +91,8 @@ PING_INTERVAL_S = 5.0
 #: How long the server may take to come up or to go down (s).
 START_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 5.0
+#: How long the pages are given to answer the server's close (s).
+CLOSE_TIMEOUT_S = 1.0
 #: Headers of every response: nothing from elsewhere, no framing, no token in
 #: a Referer (the rerun link leaves the page), nothing cached.
 SECURITY_HEADERS = {
@@ -278,8 +280,11 @@ class ConsoleServer:
             self._aio = aio
             self._started.set()
             await self._stop
-            for page in list(self._pages.values()):
-                await page.ws.close(code=1001, message=b"the operator is stopping")
+            closing = [p.ws.close(code=WSCloseCode.GOING_AWAY, message=b"the operator stopped")
+                       for p in self._pages.values()]  # fmt: skip
+            if closing:  # each waits for its page's answer, a while at most
+                await asyncio.wait([asyncio.ensure_future(c) for c in closing],
+                                   timeout=CLOSE_TIMEOUT_S)  # fmt: skip
         finally:
             await runner.cleanup()
 

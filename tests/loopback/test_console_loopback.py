@@ -308,10 +308,11 @@ def test_closing_the_console_closes_the_pages(console) -> None:
         async with aiohttp.ClientSession() as s:
             a = await s.ws_connect(url)
             await _receive(a, "role")
-            await asyncio.get_running_loop().run_in_executor(None, server.close)
+            closing = asyncio.get_running_loop().run_in_executor(None, server.close)
             closed = (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED)
             while (await a.receive(timeout=5)).type not in closed:
                 pass
+            await closing
             return a.close_code
 
     assert asyncio.run(go()) == 1001
