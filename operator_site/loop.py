@@ -30,6 +30,11 @@ Decisions made here:
   wake-up (a stalled machine), the source moves on through all of them, as
   time does, and only the newest command is sent (an older one would be stale
   on arrival).
+* A command the operator changes by hand (``TickInput.command_now``: a key
+  pressed or released in the browser console) is sent at once, in the newest
+  tick due, not at the next command tick: the command clock would add up to a
+  period (20 ms) between the key and the wire. Unless a command tick is due in
+  that wake-up anyway, which then sends it. The clock's cadence is unchanged.
 * The feedback age is the time since the newest arrival (not the newest stamp:
   a link that is slow but alive is not a lost feedback).
 * The estimators are driven by the commands as the robot applies them (round-trip
@@ -109,6 +114,8 @@ class TickInput:
     predicted_view: bytes | None = None
     #: Changes of the robot's liveliness token, oldest first (True: appeared).
     presence: Sequence[bool] = ()
+    #: The source's command changed by the operator's hand: send it now.
+    command_now: bool = False
 
 
 @dataclass(frozen=True)
@@ -189,6 +196,8 @@ class TickOutput:
     view_request: ViewRequest | None
     #: The source is done and the run has settled: stop.
     finished: bool
+    #: A command went out off the command clock (``TickInput.command_now``).
+    prompt: bool = False
 
 
 class Recorder:
@@ -354,6 +363,8 @@ class OperatorLoop:
         self._error_every = _every(op.rate_hz, op.view_error_rate_hz)
         self._settle_ticks = round(op.settle_s * op.rate_hz)
         self._done_at: int | None = None
+        # A command asked for now that no tick has been run for yet.
+        self._command_now = False
         # The estimate is of the pose at the time of the last tick run.
         self._state_ns = self.start_ns - self._dt_ns
         self._last_arrival_ns = first.arrived_ns
@@ -411,6 +422,11 @@ class OperatorLoop:
         last = (now_ns - self.start_ns) // self._dt_ns  # the newest tick due
         send_at = last - last % self._command_every  # the newest command tick due
         first = self.ticks
+        self._command_now |= inputs.command_now
+        prompt = self._command_now and first <= last and not first <= send_at <= last
+        if self._command_now and first <= last:
+            self._command_now = False
+            send_at = last if prompt else send_at
         commands: list[CmdVel] = []
         drew = viewed = False
         # Two batches: up to the command tick due, then from it, so that its
@@ -433,12 +449,14 @@ class OperatorLoop:
         view = self._view_request(self.ticks - 1) if viewed else None
         finished = self._settled()
         return TickOutput(
-            tuple(commands), t_s, ran, tuple(events), frame, self._image(inputs), view, finished
-        )
+            tuple(commands), t_s, ran, tuple(events), frame, self._image(inputs), view, finished,
+            prompt,
+        )  # fmt: skip
 
     def halt(self, now_ns: int) -> list[CmdVel]:
-        """The zero commands that end the run."""
-        return [self._next_cmd(now_ns, 0.0, 0.0) for _ in range(HALT_COMMANDS)]
+        """The zero commands that end the run, marked as its end (``end``: the
+        robot then knows its watchdog's braking was meant)."""
+        return [self._next_cmd(now_ns, 0.0, 0.0, end=True) for _ in range(HALT_COMMANDS)]
 
     def truth_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Truth stamps (ns), poses (k, 3) and applied ``cmd_seq`` (k,), in stamp order."""
@@ -501,10 +519,11 @@ class OperatorLoop:
         return []
 
     def _command(self, tick: int, now_ns: int, *, send: bool) -> CmdVel | None:
-        """The command of ``tick``: at a command tick the source's (zero while the
-        robot is gone), sent if ``send``; the robot holds the last one sent."""
+        """The command of ``tick``: at a command tick (or one sent at once) the
+        source's (zero while the robot is gone), sent if ``send``; the robot holds
+        the last one sent."""
         timeline = self.timeline
-        if tick % self._command_every:
+        if tick % self._command_every and not send:
             timeline.sent(tick, -1, 0, self._last_cmd)
             return None
         source = self.source
@@ -524,8 +543,8 @@ class OperatorLoop:
         timeline.sent(tick, cmd.seq, cmd.stamp_ns, (v, w))
         return cmd
 
-    def _next_cmd(self, now_ns: int, linear: float, angular: float) -> CmdVel:
-        cmd = CmdVel(self._seq, now_ns, linear, angular, self.sender)
+    def _next_cmd(self, now_ns: int, linear: float, angular: float, end: bool = False) -> CmdVel:
+        cmd = CmdVel(self._seq, now_ns, linear, angular, self.sender, end)
         self._seq += 1
         return cmd
 

@@ -358,7 +358,8 @@ class RemoteLoop:
         collisions = self.collisions
         lines = [
             f"tp-remote: {self.step} steps; {self._pacing.summary()}; "
-            f"watchdog trips {self.gate.watchdog_trips}; collisions {collisions.count}"
+            f"watchdog trips {self.gate.watchdog_trips}; sessions ended "
+            f"{self.gate.sessions_ended}; collisions {collisions.count}"
         ]
         camera = self._camera
         frames = "off" if camera is None else f"{camera.frames} frames ({camera.skipped} skipped)"

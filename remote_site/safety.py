@@ -204,7 +204,10 @@ class CommandGate:
         self._last_seq: LruDict[str, int] = LruDict(MAX_SENDERS)
         self._limiter = DriveLimiter(robot)
         self._applied_seq = -1
+        #: Times the watchdog braked a robot whose commands stopped unannounced.
         self.watchdog_trips = 0
+        #: Times it braked after the operator ended its session (``CmdVel.end``).
+        self.sessions_ended = 0
         self._tripped = True  # nothing received yet: stay still
 
     def offer(self, cmd: CmdVel, now_s: float, wall_ns: int | None = None) -> bool:
@@ -295,8 +298,15 @@ class CommandGate:
             self._applied_seq = target.seq
         else:
             if not self._tripped:
-                self.watchdog_trips += 1
-                log.warning("watchdog: no valid command for %.3f s: braking", self._timeout_s)
+                # The same braking either way; only the account differs. A
+                # session ends with zero commands marked so: a moving command
+                # marked as an end is not believed.
+                if target is not None and target.end and not (target.linear or target.angular):
+                    self.sessions_ended += 1
+                    log.info("the operator %r ended its session: stopped", target.sender)
+                else:
+                    self.watchdog_trips += 1
+                    log.warning("watchdog: no valid command for %.3f s: braking", self._timeout_s)
             self._tripped = True
             want_v = want_w = 0.0
         v, w = self._limiter.step(want_v, want_w, dt_s)

@@ -129,7 +129,9 @@ class CmdVel:
     """A velocity command (``topic = cmd_vel``): ``linear`` (m/s), ``angular`` (rad/s).
 
     ``sender`` identifies the publishing process (empty if not given), so that a
-    receiver can keep sequence numbers per sender.
+    receiver can keep sequence numbers per sender. ``end`` marks the zero
+    commands with which an operator ends its session: the robot brakes when
+    they stop coming, as always, and knows that was meant.
     """
 
     seq: int
@@ -137,6 +139,7 @@ class CmdVel:
     linear: float
     angular: float
     sender: str = ""
+    end: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -263,6 +266,8 @@ def encode_cmd_vel(c: CmdVel) -> bytes:
     }
     if c.sender:
         m["sender"] = c.sender
+    if c.end:
+        m["end"] = True
     return _pack(m)
 
 
@@ -501,12 +506,16 @@ def decode_cmd_vel(payload: bytes) -> CmdVel:
     """
     m = _unpack(payload)
     seq, stamp = _header(m)
+    end = m.get("end", False)
+    if not isinstance(end, bool):
+        raise WireError("bad end")
     return CmdVel(
         seq=seq,
         stamp_ns=stamp,
         linear=_float(m, "linear"),
         angular=_float(m, "angular"),
         sender=_sender(m),
+        end=end,
     )
 
 

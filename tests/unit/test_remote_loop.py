@@ -311,7 +311,7 @@ def test_the_exit_report(robot: Robot) -> None:
     robot.run(0.04)
     robot.gate.offer(CmdVel(0, robot.wall_ns, 1e3, 0.0, "x"), robot.now_s, robot.wall_ns)
     assert robot.loop.report() == [
-        "tp-remote: 20 steps; fake pacing; watchdog trips 0; collisions 0",
+        "tp-remote: 20 steps; fake pacing; watchdog trips 0; sessions ended 0; collisions 0",
         "tp-remote: sensors: odom 2 messages, camera off",
         "tp-remote: dropped commands: {'cmd_vel: absurd speed': 1}",
     ]

@@ -71,6 +71,37 @@ def test_watchdog_stops_a_moving_robot(robot: RobotConfig, sim: RobotSim) -> Non
     assert stopped_at - last_cmd_t >= WATCHDOG_S  # it did not stop before the timeout
 
 
+@pytest.mark.parametrize(
+    ("last", "ended"),
+    [((0.0, 0.0, True), True), ((0.0, 0.0, False), False), ((0.3, 0.0, True), False)],
+)
+def test_an_ended_session_brakes_the_same_and_is_counted_apart(
+    robot: RobotConfig, last: tuple[float, float, bool], ended: bool
+) -> None:
+    """The operator's last commands, zeros marked ``end``, then silence: the
+    robot holds still exactly as for a lost link, and counts it as a session's
+    end, not a watchdog trip. Unmarked zeros, or a moving command marked as an
+    end, are a trip."""
+    gate, _ = _gate(robot)
+    t, seq = 0.0, 0
+    while t < 0.5:
+        gate.offer(CmdVel(seq, 0, 0.4, 0.0, "op"), t)
+        gate.output(t, DT)
+        seq, t = seq + 1, t + DT
+    v, w, end = last
+    for _ in range(3):
+        gate.offer(CmdVel(seq, 0, v, w, "op", end), t)
+        gate.output(t, DT)
+        seq, t = seq + 1, t + DT
+    speeds = []
+    while t < 2.5:
+        m = gate.output(t, DT)
+        speeds.append(abs(m.linear_mps))
+        t += DT
+    assert speeds[-1] == 0.0 and gate.stopped_by_watchdog
+    assert (gate.sessions_ended, gate.watchdog_trips) == ((1, 0) if ended else (0, 1))
+
+
 def test_absurd_and_out_of_order_commands_never_move_it(robot: RobotConfig) -> None:
     gate, bad = _gate(robot)
     assert not gate.offer(CmdVel(0, 0, 1000.0, 0.0, "op"), 0.0)

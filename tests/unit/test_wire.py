@@ -67,6 +67,12 @@ def test_cmd_round_trip_and_minimal_foreign_client() -> None:
     # A client written from docs/protocol.md alone: plain msgpack, no sender.
     raw = msgpack.packb({"ver": 1, "seq": 0, "stamp_ns": 1, "linear": 0.1, "angular": 0})
     assert decode_cmd_vel(raw) == CmdVel(0, 1, 0.1, 0.0, "")
+    # A session's end: marked only when set, so older readers see nothing new.
+    end = CmdVel(4, 100, 0.0, 0.0, "op-1", end=True)
+    assert decode_cmd_vel(encode_cmd_vel(end)) == end
+    assert "end" not in msgpack.unpackb(encode_cmd_vel(c))
+    with pytest.raises(WireError, match="end"):
+        decode_cmd_vel(_cmd(end=1))
 
 
 def _cmd(**over: object) -> bytes:
