@@ -53,7 +53,7 @@ from operator_site.display import Display
 from operator_site.loop import SAMPLES_KEPT, Arrival, OperatorLoop, TickInput, TickOutput
 from operator_site.metrics import format_table
 from operator_site.report import evaluate, percentiles
-from operator_site.sources import CommandSource, EStopHold, make_source
+from operator_site.sources import CommandSource, EStopHold, WebSource, make_source
 from operator_site.views import Views
 from tp_common import jsonio
 from tp_common.cli import StopFlag
@@ -251,9 +251,12 @@ class _Station:
         bad: BadMessages,
         command_rate_hz: float,
         console: ConsoleServer | None = None,
+        web: WebSource | None = None,
     ) -> None:
         self.run_dir = run_dir
         self.console = console
+        #: The web source, whose changes are sent at once.
+        self.web = web
         self.inbox = inbox
         self.presence = presence
         self.display = display
@@ -270,21 +273,27 @@ class _Station:
     def advance(self, loop: OperatorLoop, now_ns: int) -> TickOutput:
         """Hand what arrived to ``loop`` woken at ``now_ns``; send and draw what it
         returns."""
-        inbox, views = self.inbox, self.views
+        inbox, views, web = self.inbox, self.views, self.web
         arrived = inbox.drain()
+        changed = False
+        if web is not None and web.changed.is_set():
+            web.changed.clear()  # what changes from here on is sent with the next
+            changed = True
         inputs = TickInput(
             poses=arrived,
             truth=inbox.take_truth(),
             frame=inbox.take_frame(),
             predicted_view=views.poll() if views is not None else None,
             presence=self.presence.take_changes(),
+            command_now=changed,
         )
         out = loop.advance(inputs, now_ns)
         done = time.time_ns()
         self.latencies_ns.extend(done - a.arrived_ns for a in arrived)
         if out.commands:
             self.send(out.commands)
-            self.timing.record()
+            if not out.prompt:  # the loop's period is the command clock's
+                self.timing.record()
         self.draw(out)
         if self.console is not None:
             self.console.publish(out)
@@ -411,6 +420,9 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         if first is None:
             return None
         source = make_source(op, cfg.robot, op.command_dt_s)
+        web = source if isinstance(source, WebSource) else None
+        if web is not None:
+            web.on_change = inbox.wake.set  # a key pressed or released wakes the loop
         if console is not None:
             source = EStopHold(source)
             console.attach(source)
@@ -426,8 +438,9 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         if views is not None and not views.wait_started(VIEWS_START_TIMEOUT_S):
             log.warning("views: the renderer is not up; no predicted view until it is")
         station = _Station(
-            run_dir, inbox, presence, cmd_pub, display, views, bad, 1.0 / op.command_dt_s, console
-        )
+            run_dir, inbox, presence, cmd_pub, display, views, bad, 1.0 / op.command_dt_s, console,
+            web,
+        )  # fmt: skip
         # Poses that arrived while the run was set up are older than its start:
         # counted as received, not fused.
         loop.note_poses(inbox.drain())

@@ -349,6 +349,13 @@ class WebSource:
     start_step : the step at start (an index of ``speed_steps``).
     deadman_timeout_s : the deadman's timeout (s).
     clock : monotonic seconds (a test's clock in tests).
+
+    Attributes
+    ----------
+    changed : set when what the page holds changes the command (a press, a
+        release, a stop, a speed step while held): the operator sends the new
+        command at once (``TickInput.command_now``) and clears it.
+    on_change : called after ``changed`` is set (the operator wakes its loop).
     """
 
     name = "web"
@@ -378,6 +385,16 @@ class WebSource:
         self._armed = False
         #: Times the deadman zeroed a held command.
         self.deadman_stops = 0
+        self.changed = threading.Event()
+        self.on_change: Callable[[], None] | None = None
+
+    def _set_axes(self, a: tuple[float, float]) -> None:
+        """The command's axes from now (the lock held); note a change."""
+        if a != self._axes:
+            self._axes = a
+            self.changed.set()
+            if self.on_change is not None:
+                self.on_change()
 
     def drive(self, linear: float, angular: float) -> None:
         """The page holds ``linear`` and ``angular`` (each clipped to [-1, 1])."""
@@ -387,7 +404,7 @@ class WebSource:
             self._held = a
             if a == (0.0, 0.0):
                 self._armed = True
-            self._axes = a if self._armed else (0.0, 0.0)
+            self._set_axes(a if self._armed else (0.0, 0.0))
 
     def stop(self, *, new_driver: bool = False) -> None:
         """Zero now; drive again only on a fresh press: at once if the page holds
@@ -396,13 +413,16 @@ class WebSource:
         with self._lock:
             if new_driver:
                 self._held = None
-            self._axes = (0.0, 0.0)
+            self._set_axes((0.0, 0.0))
             self._armed = self._held == (0.0, 0.0)
 
     def step_speed(self, delta: int) -> None:
         """Move ``delta`` speed steps up (down if negative), within the steps."""
         with self._lock:
-            self._step = max(0, min(len(self.speed_steps) - 1, self._step + delta))
+            step = max(0, min(len(self.speed_steps) - 1, self._step + delta))
+            if step != self._step and self._axes != (0.0, 0.0):
+                self.changed.set()
+            self._step = step
 
     @property
     def step(self) -> int:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from operator_site.__main__ import with_ui
-from operator_site.loop import DisplayFrame, LinkStatus
+from operator_site.loop import DisplayFrame, LinkStatus, TickOutput
 from operator_site.sources import EStopHold, PathSource, WebSource, make_source
 from operator_site.web.control import (
     MAX_MESSAGE_BYTES,
@@ -304,3 +304,70 @@ def test_hello_message_describes_the_room_robot_and_controls(cfg: RunConfig) -> 
     assert m["heartbeat_s"] < m["deadman_timeout_s"]
     cfg2 = dataclasses.replace(cfg, remote=dataclasses.replace(cfg.remote, camera_width_px=80))
     assert json.loads(hello_message(cfg2, "p"))["camera"]["width_px"] == 80
+
+
+# -- a key pressed goes out at once -------------------------------------------------------
+
+
+def test_a_change_of_the_web_source_is_sent_at_once_off_the_command_clock() -> None:
+    """A key pressed between command ticks goes out in the next tick, not at the
+    next command tick; the clock's cadence is unchanged, and the estimators,
+    driven by the commands as the robot applies them, still track the robot."""
+    from test_operator_loop import EVERY, Harness, _config
+
+    from operator_site.loop import TickInput
+
+    h = Harness(_config(source="web"))
+    web = h.loop.source
+    assert isinstance(web, WebSource)
+    web.drive(0.0, 0.0)
+    h.run(103)  # ticks 0 to 102: zero at every command tick
+    assert [c.linear for c in h.sent()] == [0.0] * 11
+    web.drive(1.0, 0.0)  # pressed after tick 102
+
+    def wake(command_now: bool) -> TickOutput:
+        out = h.loop.advance(TickInput(command_now=command_now), h.now_ns)
+        for c in out.commands:
+            h.robot.send(c)
+        h.outputs.append(out)
+        return out
+
+    out = wake(True)  # tick 103, no command tick
+    assert out.prompt and [c.linear for c in out.commands] == [0.25]
+    again = wake(True)  # the same instant: no new tick yet; kept for the next one
+    assert not again.commands
+    h.tick()  # tick 103 again for the robot's clock (nothing new for the loop)
+    out = h.tick()  # tick 104: the pending change goes out
+    assert out.prompt and [c.linear for c in out.commands] == [0.25]
+    outs = h.run(3 * EVERY)
+    assert not any(o.prompt for o in outs)
+    sent_at = [i for i, o in enumerate(outs) if o.commands]
+    assert np.all(np.diff(sent_at) == EVERY)  # the command clock is where it was
+    # A change when a command tick is due anyway goes with that tick.
+    while (h.loop.ticks % EVERY) != 0:
+        h.tick()
+    web.drive(0.0, 0.0)
+    out = wake(True)
+    assert not out.prompt and [c.linear for c in out.commands] == [0.0]
+    h.run(300)
+    asekf = h.loop.estimators["asekf"]
+    assert np.hypot(*(asekf.x[:2] - h.truth[-1][:2])) < 0.005
+
+
+def test_the_web_source_says_when_its_command_changes() -> None:
+    clock = Clock()
+    src = _web(clock)
+    woken = []
+    src.on_change = lambda: woken.append(1)
+    src.drive(0.0, 0.0)
+    assert not src.changed.is_set()  # zero was zero
+    src.drive(1.0, 0.0)
+    assert src.changed.is_set() and len(woken) == 1
+    src.changed.clear()
+    src.drive(1.0, 0.0)  # the heartbeat: nothing new
+    assert not src.changed.is_set()
+    src.step_speed(1)  # a faster step while held
+    assert src.changed.is_set()
+    src.changed.clear()
+    src.stop()
+    assert src.changed.is_set() and len(woken) == 2

@@ -52,6 +52,7 @@
   let stickAxes = null;  // [linear, angular] while the on-screen stick is held
   let padAxes = null;    // the same for a gamepad with its deadman held
   const lastPlots = {};
+  let layers = null;  // the top view's layers (makeLayers), rebuilt on a new hello
 
   // -- the connection -----------------------------------------------------------------
 
@@ -89,6 +90,7 @@
       const [sx, sy] = m.room.size_m;
       const top = $("top");
       top.height = Math.round((top.width * (sy + 2 * TOP_MARGIN_M)) / (sx + 2 * TOP_MARGIN_M));
+      layers = null;
       const r = m.robot;
       $("limits").textContent =
         `Robot's limits: ${r.max_linear_mps.toFixed(2)} m/s, ${r.max_angular_radps.toFixed(2)} rad/s`;
@@ -102,7 +104,8 @@
     } else if (m.type === "state") {
       state = m;
       lastStateAt = performance.now();
-      drawState();
+      for (const n of Object.keys(m.poses)) if (m.poses[n].every((v) => v !== null)) addTrail(n, m.poses[n]);
+      requestDraw();
     } else if (m.type === "event") {
       addEvent(m.text, m.level);
     }
@@ -111,7 +114,13 @@
   // -- images -------------------------------------------------------------------------
 
   const imageData = {};
+  const pendingImages = {};
   function onImage(buf) {
+    pendingImages[new DataView(buf, 0, 1).getUint8(0)] = buf;
+    requestDraw();
+  }
+
+  function drawImage(buf) {
     const head = new DataView(buf, 0, 5);
     const kind = head.getUint8(0);
     const w = head.getUint16(1, true);
@@ -143,119 +152,150 @@
     return lastPlots[name] ?? null;
   }
 
+  // Drawing waits for the browser's next frame, and draws only the newest of
+  // everything: the keys' events are never queued behind a backlog of frames.
+  let drawPending = false;
+  let stateDrawn = null;
+  function requestDraw() {
+    if (!drawPending) {
+      drawPending = true;
+      requestAnimationFrame(drawFrame);
+    }
+  }
+
+  function drawFrame() {
+    drawPending = false;
+    for (const kind of Object.keys(pendingImages)) {
+      drawImage(pendingImages[kind]);
+      delete pendingImages[kind];
+    }
+    if (state && state !== stateDrawn) {
+      stateDrawn = state;
+      drawState();
+    }
+  }
+
+  // The DOM is touched only where something changed (a change costs a layout).
+  function setText(id, text, cls) {
+    const el = $(id);
+    if (el.textContent !== text) el.textContent = text;
+    if (cls !== undefined && el.className !== cls) el.className = cls;
+  }
+
+  function setHidden(id, hidden) {
+    const el = $(id);
+    if (el.hidden !== hidden) el.hidden = hidden;
+  }
+
   function drawState() {
     const s = state;
     const link = s.link;
-    const robot = $("robot-status");
-    robot.textContent = link.alive ? "alive" : "GONE: commands stopped";
-    robot.className = link.alive ? "ok" : "bad";
-    const fb = $("feedback");
-    fb.textContent = link.feedback_lost
+    setText("robot-status", link.alive ? "alive" : "GONE: commands stopped", link.alive ? "ok" : "bad");
+    setText("feedback", link.feedback_lost
       ? `FEEDBACK LOST: no pose for ${link.feedback_age_ms.toFixed(0)} ms; predicting`
-      : `newest pose arrived ${link.feedback_age_ms.toFixed(0)} ms ago`;
-    fb.className = link.feedback_lost ? "bad" : "ok";
-    $("pose-age").textContent = fmt(plot("delays/feedback_age"), 0, "ms");
-    $("uplink").textContent = fmt(plot("delays/uplink"), 0, "ms");
-    $("downlink").textContent = fmt(plot("delays/downlink"), 0, "ms");
-    $("loss").textContent = fmt(plot("loss/downlink"), 1, "%");
-    $("nis").textContent = fmt(plot("nis/asekf"), 2, "");
-    const re = $("robot-estop");
+      : `newest pose arrived ${link.feedback_age_ms.toFixed(0)} ms ago`, link.feedback_lost ? "bad" : "ok");
+    setText("pose-age", fmt(plot("delays/feedback_age"), 0, "ms"));
+    setText("uplink", fmt(plot("delays/uplink"), 0, "ms"));
+    setText("downlink", fmt(plot("delays/downlink"), 0, "ms"));
+    setText("loss", fmt(plot("loss/downlink"), 1, "%"));
+    setText("nis", fmt(plot("nis/asekf"), 2, ""));
     if (s.robot) {
-      re.textContent = `${s.robot.estop_latched ? "LATCHED" : "released"} (reported ${s.robot.age_s.toFixed(1)} s ago; ` +
-        `${s.robot.watchdog_trips} watchdog trips)`;
-      re.className = s.robot.estop_latched ? "bad" : "";
+      setText("robot-estop", `${s.robot.estop_latched ? "LATCHED" : "released"} (reported ` +
+        `${s.robot.age_s.toFixed(1)} s ago; ${s.robot.watchdog_trips} watchdog trips)`,
+      s.robot.estop_latched ? "bad" : "");
     }
-    const banner = $("banner");
     const alarms = [];
     if (s.drive.hold === "engaged") alarms.push("E-STOP ENGAGED");
     if (!link.alive) alarms.push("ROBOT GONE");
     if (link.feedback_lost) alarms.push("FEEDBACK LOST: predicting");
-    banner.hidden = alarms.length === 0;
-    banner.textContent = alarms.join(" · ");
+    setHidden("banner", alarms.length === 0);
+    setText("banner", alarms.join(" · "));
     drawErrors(s);
     drawDrive(s);
     const url = s.viewer_url;
-    $("viewer").hidden = !url;
-    if (url) $("viewer-link").href = url;
+    setHidden("viewer", !url);
+    if (url && $("viewer-link").href !== url) $("viewer-link").href = url;
     drawTop(s);
   }
 
+  let errorRows = "";
   function drawErrors(s) {
     const rows = Object.keys(s.plots).filter((k) => k.startsWith("errors/"));
-    $("errors-box").hidden = rows.length === 0;
-    $("errors").innerHTML = "";
-    for (const k of rows) {
-      const name = k.slice("errors/".length);
-      const tr = document.createElement("tr");
-      const sw = document.createElement("td");
-      const swatch = document.createElement("span");
-      swatch.className = "sw";
-      swatch.style.background = COLORS[name] || "#ccc";  // CSSOM: allowed by the page's CSP
-      sw.append(swatch);
-      const label = document.createElement("td");
-      label.textContent = LABELS[name] || name;
-      const value = document.createElement("td");
-      value.id = `error-${name}`;
-      value.textContent = fmt(s.plots[k], 1, "mm");
-      tr.append(sw, label, value);
-      $("errors").append(tr);
+    setHidden("errors-box", rows.length === 0);
+    if (rows.join() !== errorRows) {
+      errorRows = rows.join();
+      $("errors").replaceChildren();
+      for (const k of rows) {
+        const name = k.slice("errors/".length);
+        const tr = document.createElement("tr");
+        const sw = document.createElement("td");
+        const swatch = document.createElement("span");
+        swatch.className = "sw";
+        swatch.style.background = COLORS[name] || "#ccc";  // CSSOM: allowed by the page's CSP
+        sw.append(swatch);
+        const label = document.createElement("td");
+        label.textContent = LABELS[name] || name;
+        const value = document.createElement("td");
+        value.id = `error-${name}`;
+        tr.append(sw, label, value);
+        $("errors").append(tr);
+      }
     }
+    for (const k of rows) setText(`error-${k.slice("errors/".length)}`, fmt(s.plots[k], 1, "mm"));
   }
 
   function drawDrive(s) {
     const d = s.drive;
-    $("cmd").textContent = `command: ${s.cmd[0].toFixed(2)} m/s, ${s.cmd[1].toFixed(2)} rad/s`;
+    setText("cmd", `command: ${s.cmd[0].toFixed(2)} m/s, ${s.cmd[1].toFixed(2)} rad/s`);
     const web = d.source === "web";
-    const hold = $("hold");
-    hold.textContent = { engaged: "E-STOP ENGAGED", cleared: "e-stop cleared: path paused", running: "" }[d.hold] ?? "";
-    hold.className = d.hold === "engaged" ? "badge bad" : "badge warn";
-    $("resume").hidden = !(driving && d.hold === "cleared");
+    setText("hold", { engaged: "E-STOP ENGAGED", cleared: "e-stop cleared: path paused", running: "" }[d.hold] ?? "",
+      d.hold === "engaged" ? "badge bad" : "badge warn");
+    setHidden("resume", !(driving && d.hold === "cleared"));
     $("clear").disabled = !driving;
     for (const id of ["faster", "slower"]) $(id).disabled = !(driving && web);
-    $("stick").className = driving && web ? "" : "off";
+    const stickClass = driving && web ? "" : "off";
+    if ($("stick").className !== stickClass) $("stick").className = stickClass;
     let note = "";
     if (!web) note = `The robot follows the ${d.source} source; the e-stop still works.`;
     else if (!driving) note = "View only: take control to drive.";
     else if (d.hold === "engaged") note = "E-stop engaged: clear it, then press a key to drive.";
     else if (d.waiting_release) note = "Release every key and the stick to drive again.";
-    $("drive-note").textContent = note;
+    setText("drive-note", note);
     if (web && hello) {
       const n = hello.speed_steps.length;
-      $("speed").textContent = `speed ${d.step + 1} of ${n}: ${d.linear_mps.toFixed(2)} m/s, ${d.angular_radps.toFixed(2)} rad/s`;
+      setText("speed", `speed ${d.step + 1} of ${n}: ${d.linear_mps.toFixed(2)} m/s, ${d.angular_radps.toFixed(2)} rad/s`);
     } else {
-      $("speed").textContent = "–";
+      setText("speed", "–");
     }
   }
 
   // -- the top view -------------------------------------------------------------------------
 
-  function addTrail(name, p) {
-    const t = trails[name] || (trails[name] = []);
-    const last = t[t.length - 1];
-    if (!last || Math.abs(p[0] - last[0]) + Math.abs(p[1] - last[1]) >= TRAIL_STEP_M) {
-      t.push([p[0], p[1]]);
-      if (t.length > TRAIL_POINTS) t.splice(0, t.length - TRAIL_POINTS);
-    }
-  }
+  // The top view in three layers: the room (drawn once), the trails (each new
+  // segment drawn once) and, every frame, the robots on top of them.
 
-  function drawTop(s) {
+  function makeLayers() {
     const canvas = $("top");
-    const ctx = canvas.getContext("2d");
     const W = canvas.width;
     const H = canvas.height;
-    ctx.clearRect(0, 0, W, H);
-    if (!hello) return;
     const room = hello.room;
     const [ox, oy] = room.origin_m;
     const [sx, sy] = room.size_m;
-    const margin = TOP_MARGIN_M;
-    const scale = Math.min(W / (sx + 2 * margin), H / (sy + 2 * margin));
+    const scale = Math.min(W / (sx + 2 * TOP_MARGIN_M), H / (sy + 2 * TOP_MARGIN_M));
     const cx = (W - sx * scale) / 2 - ox * scale;
     const cy = (H + sy * scale) / 2 + oy * scale;
-    const X = (x) => cx + x * scale;
-    const Y = (y) => cy - y * scale;
-    // The floor, a 0.5 m grid, the walls.
-    ctx.fillStyle = "#1a1f27";
+    const layer = () => { const c = document.createElement("canvas"); c.width = W; c.height = H; return c; };
+    const l = { room: layer(), trails: layer(), scale, X: (x) => cx + x * scale, Y: (y) => cy - y * scale };
+    drawRoom(l.room.getContext("2d"), l, room);
+    layers = l;
+    for (const n of Object.keys(trails)) drawTrail(n, 0);
+  }
+
+  function drawRoom(ctx, l, room) {
+    const { X, Y, scale } = l;
+    const [ox, oy] = room.origin_m;
+    const [sx, sy] = room.size_m;
+    ctx.fillStyle = "#1a1f27";  // the floor, a 0.5 m grid, the walls, the furniture
     ctx.fillRect(X(ox), Y(oy + sy), sx * scale, sy * scale);
     ctx.strokeStyle = "#252c36";
     ctx.lineWidth = 1;
@@ -275,27 +315,57 @@
       ctx.fillRect((-b.size_m[0] / 2) * scale, (-b.size_m[1] / 2) * scale, b.size_m[0] * scale, b.size_m[1] * scale);
       ctx.restore();
     }
+  }
+
+  function drawTrail(name, from) {
+    // The trail of ``name`` from its point ``from`` on, onto the trails layer.
+    const t = trails[name];
+    if (!layers || t.length - from < 2) return;
+    const { X, Y } = layers;
+    const ctx = layers.trails.getContext("2d");
+    ctx.strokeStyle = COLORS[name] || "#ccc";
+    ctx.globalAlpha = 0.55;
+    ctx.lineWidth = 1.5;
+    ctx.beginPath();
+    ctx.moveTo(X(t[from][0]), Y(t[from][1]));
+    for (let i = from + 1; i < t.length; i++) ctx.lineTo(X(t[i][0]), Y(t[i][1]));
+    ctx.stroke();
+  }
+
+  function addTrail(name, p) {
+    const t = trails[name] || (trails[name] = []);
+    const last = t[t.length - 1];
+    if (last && Math.abs(p[0] - last[0]) + Math.abs(p[1] - last[1]) < TRAIL_STEP_M) return;
+    t.push([p[0], p[1]]);
+    if (t.length > TRAIL_POINTS * 1.1) {  // forget the oldest tenth, and redraw what is left
+      t.splice(0, t.length - TRAIL_POINTS);
+      if (layers) {
+        layers.trails.getContext("2d").clearRect(0, 0, layers.trails.width, layers.trails.height);
+        for (const n of Object.keys(trails)) drawTrail(n, 0);
+      }
+    } else {
+      drawTrail(name, t.length - 2);
+    }
+  }
+
+  function drawTop(s) {
+    const canvas = $("top");
+    const ctx = canvas.getContext("2d");
+    if (!hello) return;
+    if (!layers) makeLayers();
+    const { X, Y, scale } = layers;
+    ctx.clearRect(0, 0, canvas.width, canvas.height);
+    ctx.drawImage(layers.room, 0, 0);
+    ctx.drawImage(layers.trails, 0, 0);
     ctx.fillStyle = "rgba(200,60,160,0.85)";
     for (const [x, y] of s.people) {
       ctx.beginPath();
       ctx.arc(X(x), Y(y), 0.2 * scale, 0, 2 * Math.PI);
       ctx.fill();
     }
+    const rank = (n) => (ORDER.includes(n) ? ORDER.indexOf(n) : ORDER.length);
     const names = Object.keys(s.poses).filter((n) => s.poses[n].every((v) => v !== null));
-    names.sort((a, b) => (ORDER.indexOf(a) + 99 * (ORDER.indexOf(a) < 0)) - (ORDER.indexOf(b) + 99 * (ORDER.indexOf(b) < 0)));
-    for (const n of names) addTrail(n, s.poses[n]);
-    ctx.lineWidth = 1.5;
-    for (const n of names) {
-      const t = trails[n];
-      if (!t || t.length < 2) continue;
-      ctx.strokeStyle = COLORS[n] || "#ccc";
-      ctx.globalAlpha = 0.55;
-      ctx.beginPath();
-      ctx.moveTo(X(t[0][0]), Y(t[0][1]));
-      for (const [x, y] of t) ctx.lineTo(X(x), Y(y));
-      ctx.stroke();
-    }
-    ctx.globalAlpha = 1;
+    names.sort((a, b) => rank(a) - rank(b));
     if (s.cov && s.poses.asekf) drawEllipse(ctx, s.poses.asekf, s.cov, X, Y, scale);
     const L = hello.robot.base_length_m * scale;
     const Wd = hello.robot.base_width_m * scale;
