@@ -243,19 +243,37 @@ def latency_bare(url: str, cmds: Commands, trials: int, rng: random.Random) -> d
         return pool.submit(lambda: asyncio.run(go())).result()
 
 
-def screenshot(page: Any, path: Path) -> None:
-    """The console while driving an arc, with its trails."""
-    page.keyboard.down("ArrowUp")
-    time.sleep(1.5)
-    page.keyboard.down("ArrowLeft")
-    time.sleep(2.5)
-    page.screenshot(path=str(path))
-    page.keyboard.up("ArrowLeft")
-    page.keyboard.up("ArrowUp")
-    time.sleep(1.0)
+def screenshot(workdir: Path, path: Path) -> None:
+    """The console while driving an arc through 0.25 s each way (so that the
+    delayed pose lags the estimate visibly), with its trails."""
+    from playwright.sync_api import sync_playwright
+
+    delay = '{ model = "constant", mean_s = 0.25 }'
+    toml = (f"{_web_toml(workdir)}[channel.uplink]\ndelay = {delay}\n"
+            f"[channel.downlink]\ndelay = {delay}\n")  # fmt: skip
+    procs = Procs(workdir, toml, ())
+    try:
+        url = procs.wait_for("operator", _URL.pattern).group(1)
+        procs.wait_for("operator", "driving with the web source")
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+            page = browser.new_page(viewport={"width": 1400, "height": 860})
+            page.goto(url)
+            page.wait_for_selector("#robot-status:has-text('alive')")
+            page.keyboard.press("+")
+            page.keyboard.down("ArrowUp")
+            time.sleep(1.5)
+            page.keyboard.down("ArrowLeft")
+            time.sleep(3.0)
+            page.screenshot(path=str(path))
+            page.keyboard.up("ArrowLeft")
+            page.keyboard.up("ArrowUp")
+            browser.close()
+    finally:
+        procs.stop()
 
 
-def run_latency(workdir: Path, trials: int, shot: Path | None) -> dict[str, Any]:
+def run_latency(workdir: Path, trials: int) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
 
     procs = Procs(workdir, _web_toml(workdir), ())
@@ -271,8 +289,6 @@ def run_latency(workdir: Path, trials: int, shot: Path | None) -> dict[str, Any]
             page.goto(url)
             page.wait_for_selector("#role:has-text('you drive')")
             page.wait_for_selector("#robot-status:has-text('alive')")
-            if shot is not None:
-                screenshot(page, shot)
             out = {"browser": latency_browser(page, cmds, trials, rng)}
             page.close()
             browser.close()
@@ -362,7 +378,9 @@ def main() -> int:
         return 2
     with tempfile.TemporaryDirectory() as d:
         root = Path(d)
-        lat = run_latency(root / "latency", args.trials, args.screenshot)
+        if args.screenshot is not None:
+            screenshot(root / "screenshot", args.screenshot)
+        lat = run_latency(root / "latency", args.trials)
         cpu: dict[str, list[dict[str, Any]]] = {"none": [], "web": []}
         for i in range(args.cpu_runs):
             for ui in ("none", "web"):

@@ -322,10 +322,12 @@ class ConsoleServer:
         self._next_page += 1
         self._pages[page.id] = page
         self.counts["pages"] += 1
-        if self._seat.join(page.id, page.name):
+        drives = self._seat.join(page.id, page.name)
+        if drives:
             self._stop_web(new_driver=True)
         await ws.send_str(hello_message(self.cfg, page.name))
         self._roles()
+        self._event(f"{page.name} connected: {'drives' if drives else 'watches'}")
         writer = asyncio.ensure_future(self._write(page))
         try:
             async for msg in ws:
@@ -338,9 +340,12 @@ class ConsoleServer:
         finally:
             writer.cancel()
             del self._pages[page.id]
+            left = f"{page.name} left"
             if self._seat.leave(page.id):
                 self._stop_web(new_driver=True)
+                left += ": nobody drives"
             self._roles()
+            self._event(left)
         return ws
 
     async def _write(self, page: _Page) -> None:

@@ -232,6 +232,8 @@ def test_a_page_receives_state_images_and_events(image_format: str) -> None:
             a = await s.ws_connect(url)
             await _receive(a, "role")
             server.publish(_output(rgb, (Event("feedback lost: no pose for 60 ms"),)))
+            joined = await _receive(a, "event")
+            assert joined["text"] == "page 1 (127.0.0.1) connected: drives"
             event = await _receive(a, "event")
             assert event == {"type": "event", "text": "feedback lost: no pose for 60 ms",
                              "level": "WARN"}  # fmt: skip

@@ -21,8 +21,9 @@
     landing: "command lands here", asekf_pmf: "AS-EKF, lag pmf", replay: "replay EKF",
     dead_reckoning: "dead reckoning", asekf_dyn: "AS-EKF, dynamics", replay_dyn: "replay, dynamics",
   };
-  // Drawn back to front: the estimate of now on top.
-  const ORDER = ["truth", "measured", "ekf", "landing", "asekf"];
+  // Drawn back to front: the estimate of now on top, the delayed pose above the
+  // EKF (which sits on it: it takes each late pose for a current one).
+  const ORDER = ["truth", "ekf", "measured", "landing", "asekf"];
   // Drive keys: [linear, angular] directions (angular counter-clockwise: left).
   const KEYS = {
     ArrowUp: [1, 0], KeyW: [1, 0], ArrowDown: [-1, 0], KeyS: [-1, 0],
