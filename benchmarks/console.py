@@ -35,6 +35,7 @@ import argparse
 import asyncio
 import io
 import json
+import os
 import random
 import re
 import shutil
@@ -321,9 +322,18 @@ def run_cpu(workdir: Path, ui: str, window_s: float) -> dict[str, Any]:
             pid = procs.procs["operator"].pid
             time.sleep(WARMUP_S)
             kids = descendants(pid)
-            c0, k0, t0 = cpu_s(pid), sum(cpu_s(k) for k in kids), time.monotonic()
+            # The browser: this script's descendants but the run's processes and theirs.
+            run = {p.pid for p in procs.procs.values()}
+            run |= {k for p in run for k in descendants(p)}
+            page_procs = [k for k in descendants(os.getpid()) if k not in run]
+
+            def sample() -> tuple[float, float, float, float]:
+                return (cpu_s(pid), sum(cpu_s(k) for k in kids),
+                        sum(cpu_s(k) for k in page_procs), time.monotonic())  # fmt: skip
+
+            c0, k0, b0, t0 = sample()
             time.sleep(window_s)
-            c1, k1, t1 = cpu_s(pid), sum(cpu_s(k) for k in kids), time.monotonic()
+            c1, k1, b1, t1 = sample()
             if browser is not None:
                 states = page.evaluate("document.getElementById('cmd').textContent")
                 assert states.startswith("command:"), states
@@ -334,6 +344,7 @@ def run_cpu(workdir: Path, ui: str, window_s: float) -> dict[str, Any]:
         return {
             "cpu_main_pct": 100.0 * (c1 - c0) / (t1 - t0),
             "cpu_children_pct": 100.0 * (k1 - k0) / (t1 - t0),
+            "cpu_browser_pct": 100.0 * (b1 - b0) / (t1 - t0),
             "longest_period_ms": metrics["loop"]["longest_period_ms"],
             "pose_to_estimate_p99_ms": metrics["pose_to_estimate_latency_ms"]["p99"],
             "states_sent": metrics.get("console", {}).get("states_sent", 0),
@@ -403,7 +414,8 @@ def main() -> int:
         for i, r in enumerate(cpu[ui]):
             rows.append(r)
             print(f"  --ui {ui:<4} run {i + 1}: main {r['cpu_main_pct']:5.1f} %  renderer "
-                  f"{r['cpu_children_pct']:5.1f} %  longest command period "
+                  f"{r['cpu_children_pct']:5.1f} %  browser {r['cpu_browser_pct']:5.1f} %  "
+                  f"longest command period "
                   f"{r['longest_period_ms']:5.1f} ms  pose->estimate p99 "
                   f"{r['pose_to_estimate_p99_ms']:5.2f} ms  states sent {r['states_sent']}")  # fmt: skip
     if args.cpu_runs:
