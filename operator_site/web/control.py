@@ -6,7 +6,8 @@ Decisions made here:
 * A page's message is one JSON object of at most :data:`MAX_MESSAGE_BYTES`
   with a known ``type`` and exactly the fields of that type, each of its type
   and range (an axis is a finite number in [-1, 1]). Anything else is refused
-  with a reason (:class:`MessageError`); the server drops it, counts it and
+  with a reason (:class:`~tp_common.wire.WireError`, as a bad message off the
+  network is); the server drops it, counts it and
   warns at most once a second. Nothing refused ever reaches the command source.
 * One driver at a time (:class:`DriverSeat`): the first page to connect when
   nobody drives holds the controls; later pages watch until one takes control;
@@ -31,6 +32,7 @@ import numpy as np
 
 from operator_site.loop import DisplayFrame
 from tp_common.config import RunConfig
+from tp_common.wire import WireError
 
 log = logging.getLogger("tp-operator")
 
@@ -38,14 +40,6 @@ log = logging.getLogger("tp-operator")
 MAX_MESSAGE_BYTES = 1024
 #: Image kinds of the binary frames (their first byte).
 IMAGE_KINDS = {"camera/delayed": 1, "camera/predicted": 2}
-
-
-class MessageError(ValueError):
-    """A page's message that is refused; ``reason`` says why (for the counts)."""
-
-    def __init__(self, reason: str) -> None:
-        self.reason = reason
-        super().__init__(reason)
 
 
 @dataclass(frozen=True)
@@ -94,9 +88,9 @@ _FIELDS: dict[str, tuple[str, ...]] = {
 def _axis(m: Mapping[str, Any], name: str) -> float:
     v = m[name]
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise MessageError(f"{name} is not a number")
+        raise WireError(f"{name} is not a number")
     if not math.isfinite(v) or not -1.0 <= v <= 1.0:
-        raise MessageError(f"{name} is not in [-1, 1]")
+        raise WireError(f"{name} is not in [-1, 1]")
     return float(v)
 
 
@@ -105,32 +99,32 @@ def parse_message(data: str | bytes) -> Message:
 
     Raises
     ------
-    MessageError
+    WireError
         Naming what is wrong with it.
     """
     if len(data) > MAX_MESSAGE_BYTES:
-        raise MessageError("too long")
+        raise WireError("too long")
     try:
         m = json.loads(data)
     except (ValueError, RecursionError):
-        raise MessageError("not JSON") from None
+        raise WireError("not JSON") from None
     if not isinstance(m, dict):
-        raise MessageError("not a JSON object")
+        raise WireError("not a JSON object")
     kind = m.get("type")
     if not isinstance(kind, str) or kind not in _FIELDS:
-        raise MessageError("unknown type")
+        raise WireError("unknown type")
     fields = _FIELDS[kind]
     if set(m) != {"type", *fields}:
-        raise MessageError(f"{kind}: fields must be {', '.join(fields) or 'none'}")
+        raise WireError(f"{kind}: fields must be {', '.join(fields) or 'none'}")
     if kind == "drive":
         return Drive(_axis(m, "linear"), _axis(m, "angular"))
     if kind == "speed":
         if type(m["delta"]) is not int or m["delta"] not in (-1, 1):
-            raise MessageError("speed: delta must be 1 or -1")
+            raise WireError("speed: delta must be 1 or -1")
         return Speed(m["delta"])
     if kind == "estop":
         if type(m["engage"]) is not bool:
-            raise MessageError("estop: engage must be true or false")
+            raise WireError("estop: engage must be true or false")
         return EStopRequest(m["engage"])
     return Take() if kind == "take" else Resume()
 
@@ -293,7 +287,6 @@ __all__ = [
     "DriverSeat",
     "EStopRequest",
     "Message",
-    "MessageError",
     "Resume",
     "Speed",
     "Take",

@@ -58,7 +58,6 @@ from operator_site.web.control import (
     Drive,
     DriverSeat,
     EStopRequest,
-    MessageError,
     Resume,
     Speed,
     Take,
@@ -70,7 +69,7 @@ from operator_site.web.control import (
 )
 from tp_common.config import ConfigError, RunConfig
 from tp_common.ratelimit import TokenBucket
-from tp_common.wire import BadMessages, RemoteStats
+from tp_common.wire import BadMessages, RemoteStats, WireError
 
 log = logging.getLogger("tp-operator")
 
@@ -459,7 +458,7 @@ class ConsoleServer:
     def _on_text(self, page: _Page, data: str) -> None:
         try:
             msg = parse_message(data)
-        except MessageError as exc:
+        except WireError as exc:
             self._bad.drop("console", exc.reason)
             return
         stop = isinstance(msg, Drive) and msg.linear == 0.0 and msg.angular == 0.0
@@ -468,10 +467,8 @@ class ConsoleServer:
             return
         driving = self._seat.driver == page.id
         if isinstance(msg, EStopRequest):
-            if msg.engage:
-                self._engage(page)
-            elif driving:
-                self._clear(page)
+            if msg.engage or driving:
+                self._set_estop(page, msg.engage)
             else:
                 self._bad.drop("console", "e-stop clear from a watching page")
         elif isinstance(msg, Take):
@@ -492,25 +489,21 @@ class ConsoleServer:
             self._hold.resume()
             log.info("console: %s resumed the %s source", page.name, self._hold.name)
 
-    def _engage(self, page: _Page) -> None:
-        self._estop(True)
-        self._engaged = True
-        if self._hold is not None:
+    def _set_estop(self, page: _Page, engage: bool) -> None:
+        """Engage or clear the e-stop for ``page``: the message out, the source
+        held or released (and stopped either way), the count, the logs."""
+        self._estop(engage)
+        self._engaged = engage
+        if self._hold is not None and engage:
             self._hold.engage()
-        self._stop_web()
-        self.counts["estop_engaged"] += 1
-        log.warning("console: e-stop ENGAGED by %s", page.name)
-        self._event(f"e-stop ENGAGED by {page.name}", "WARN")
-
-    def _clear(self, page: _Page) -> None:
-        self._estop(False)
-        self._engaged = False
-        if self._hold is not None:
+        elif self._hold is not None:
             self._hold.clear()
         self._stop_web()
-        self.counts["estop_cleared"] += 1
-        log.warning("console: e-stop cleared by %s", page.name)
-        self._event(f"e-stop cleared by {page.name}: press a key to drive again", "INFO")
+        self.counts["estop_engaged" if engage else "estop_cleared"] += 1
+        what = "ENGAGED" if engage else "cleared"
+        log.warning("console: e-stop %s by %s", what, page.name)
+        after = "" if engage else ": press a key to drive again"
+        self._event(f"e-stop {what} by {page.name}{after}", "WARN" if engage else "INFO")
 
 
 __all__ = ["ConsoleServer"]

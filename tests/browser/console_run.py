@@ -273,9 +273,15 @@ def launch_browser() -> tuple[Any, Browser]:
 
 def open_console(browser: Browser, url: str, role: str = "you drive") -> Page:
     """A page of the console in a context of its own (its own cookies), once its
-    role shows ``role``."""
+    role shows ``role``. A page meant to drive takes control if it has to (the
+    previous test's page may not be gone yet)."""
     page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
     page.goto(url)
+    page.wait_for_function(
+        "() => /^(you drive|view only)/.test(document.getElementById('role').textContent)"
+    )
+    if role == "you drive" and page.inner_text("#role").startswith("view only"):
+        page.click("#take")
     page.wait_for_function(
         "role => document.getElementById('role').textContent.startsWith(role)", arg=role
     )

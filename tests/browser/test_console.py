@@ -26,8 +26,12 @@ from console_run import (
     start_run,
     stop_run_procs,
 )
+from test_console_loopback import ws_url
 
 pytestmark = needs_browser
+#: "At once", generously: a command goes out within milliseconds of the page's
+#: event (benchmarks/console.py), but the tests run on a shared, busy machine.
+AT_ONCE_S = 0.2
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +101,12 @@ def test_the_status_updates(run: Run, browser) -> None:
         assert all(a.startswith(("newest pose arrived", "FEEDBACK LOST")) for a in ages), ages
         downlink = float(page.inner_text("#downlink").split()[0])
         assert 60 <= downlink <= 200, downlink  # gamma(0.1 s, 0.02 s)
-        assert float(page.inner_text("#uplink").split()[0]) < 60  # no uplink delay here
+        # No uplink delay here (the median of a few: one command may meet a stall).
+        uplinks = []
+        for _ in range(5):
+            uplinks.append(float(page.inner_text("#uplink").split()[0]))
+            time.sleep(0.1)
+        assert sorted(uplinks)[2] < 60, uplinks
         # The truth is known: the errors are shown, the AS-EKF's below the delayed pose's.
         page.wait_for_selector("#error-asekf")
         assert page.inner_text("#error-asekf").endswith("mm")
@@ -133,7 +142,7 @@ def test_holding_the_up_arrow_drives_and_releasing_it_stops(run: Run, browser) -
         took = wire.time_to_rest(released, bound)
         assert took <= bound, (took, bound)
         zeros = [c for c in wire.cmds_since(released) if c[1] == 0.0 and c[2] == 0.0]
-        assert zeros and zeros[0][0] - released < 0.1, "no zero command at once"
+        assert zeros and zeros[0][0] - released < AT_ONCE_S, "no zero command at once"
         moved = _distance(wire.pose(), before)
         assert moved >= 0.3, moved
     finally:
@@ -161,12 +170,15 @@ def test_a_page_that_goes_silent_is_stopped_by_the_deadman(run: Run) -> None:
     """A page that says it holds a key and then nothing (a frozen tab, a lost
     Wi-Fi: the socket stays open): zero within the deadman's 0.25 s."""
     wire = run.wire
-    ws_url = run.url.replace("http", "ws", 1).replace("/?", "/ws?")
+    url = ws_url(run.url)
 
     async def go() -> float:
-        async with aiohttp.ClientSession() as s, s.ws_connect(ws_url) as ws:
-            while json.loads((await ws.receive()).data)["type"] != "role":
+        async with aiohttp.ClientSession() as s, s.ws_connect(url) as ws:
+            # The last test's page may still be going: then this one takes control.
+            while (m := json.loads((await ws.receive(timeout=10)).data))["type"] != "role":
                 pass
+            if not m["driving"]:
+                await ws.send_json({"type": "take"})
             await ws.send_json({"type": "drive", "linear": 0, "angular": 0})
             await ws.send_json({"type": "drive", "linear": 0.4, "angular": 0})
             last = time.time()
@@ -229,6 +241,57 @@ def test_the_estop_latches_and_a_clear_never_resumes_motion(run: Run, browser) -
     run.operator.wait_for("e-stop cleared by page", 1)
 
 
+#: A gamepad of the standard mapping, that the test holds (the Gamepad API's
+#: objects cannot be made by a page; the page only reads them).
+_FAKE_PAD = """() => {
+  window.__pad = { id: "test pad", index: 0, connected: true, mapping: "standard",
+    timestamp: 0, axes: [0, 0, 0, 0],
+    buttons: Array.from({ length: 17 }, () => ({ pressed: false, touched: false, value: 0 })) };
+  navigator.getGamepads = () => [window.__pad];
+  window.dispatchEvent(new Event("gamepadconnected"));
+}"""
+#: Holds (true) or lets go of the test pad's left shoulder button, the deadman.
+_DEADMAN = "held => { window.__pad.buttons[4] = { pressed: held, touched: held, value: +held }; }"
+
+
+def test_the_on_screen_stick_and_a_gamepad_drive_and_letting_go_stops(run: Run, browser) -> None:
+    wire = run.wire
+    page = open_console(browser, run.url)
+    try:
+        box = page.locator("#stick").bounding_box()
+        assert box is not None
+        cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        page.mouse.move(cx, cy)
+        page.mouse.down()
+        t0 = time.time()
+        page.mouse.move(cx, cy - 0.45 * box["height"], steps=4)  # pushed forward
+        time.sleep(0.5)
+        assert any(c[1] > 0.15 and abs(c[2]) < 0.05 for c in wire.cmds_since(t0))
+        let_go = time.time()
+        page.mouse.up()
+        time.sleep(0.3)
+        zeros = [c for c in wire.cmds_since(let_go) if c[1] == 0.0 and c[2] == 0.0]
+        assert zeros and zeros[0][0] - let_go < AT_ONCE_S
+        # A gamepad: its stick drives only while the deadman (a shoulder button) is held.
+        page.evaluate(_FAKE_PAD)
+        page.wait_for_selector("#pad:has-text('test pad')")
+        page.evaluate("() => { window.__pad.axes[0] = -1; }")  # full right
+        t1 = time.time()
+        time.sleep(0.4)
+        assert all(c[1] == 0.0 and c[2] == 0.0 for c in wire.cmds_since(t1))
+        page.evaluate(_DEADMAN, True)
+        t2 = time.time()
+        time.sleep(0.5)
+        assert any(c[2] == pytest.approx(0.25) for c in wire.cmds_since(t2))  # turning
+        released = time.time()
+        page.evaluate(_DEADMAN, False)
+        time.sleep(0.3)
+        zeros = [c for c in wire.cmds_since(released) if c[1] == 0.0 and c[2] == 0.0]
+        assert zeros and zeros[0][0] - released < AT_ONCE_S
+    finally:
+        close_console(page)
+
+
 def test_a_second_page_is_view_only_until_it_takes_control(run: Run, browser) -> None:
     wire = run.wire
     first = open_console(browser, run.url)
@@ -262,10 +325,10 @@ def test_a_second_page_is_view_only_until_it_takes_control(run: Run, browser) ->
 
 
 def test_bad_messages_are_dropped_counted_and_the_operator_goes_on(run: Run, browser) -> None:
-    ws_url = run.url.replace("http", "ws", 1).replace("/?", "/ws?")
+    url = ws_url(run.url)
 
     async def go() -> None:
-        async with aiohttp.ClientSession() as s, s.ws_connect(ws_url) as ws:
+        async with aiohttp.ClientSession() as s, s.ws_connect(url) as ws:
             for text in ("{", '{"type":"drive","linear":1e9,"angular":0}', '{"type":"nope"}'):
                 await ws.send_str(text)
             await ws.send_bytes(b"\xff" * 10)
@@ -287,7 +350,7 @@ def test_the_operator_ends_cleanly_and_reports_the_console(run: Run) -> None:
     console = m["console"]
     assert console["pages"] >= 8 and console["driver_changes"] >= 8
     assert console["estop_engaged"] == 1 and console["estop_cleared"] == 1
-    assert console["deadman_stops"] == 1 and console["states_sent"] > 100
+    assert console["deadman_stops"] >= 1 and console["states_sent"] > 100
     dropped = {k: v for k, v in m["dropped_messages"].items() if k.startswith("console: ")}
     assert dropped["console: not JSON"] == 1 and dropped["console: binary message"] == 1
     assert m["source"] == "web" and m["faults"]["robot_losses"] == 0

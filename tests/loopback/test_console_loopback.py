@@ -53,6 +53,11 @@ def console() -> Iterator[tuple[ConsoleServer, Estops, BadMessages, EStopHold]]:
         server.close()
 
 
+def ws_url(url: str) -> str:
+    """The console's WebSocket address, with the token, from its address."""
+    return url.replace("http", "ws", 1).replace("/?", "/ws?")
+
+
 def _base(server: ConsoleServer) -> str:
     return server.url.split("?")[0]
 
@@ -126,7 +131,7 @@ def test_one_driver_and_the_estop_rules(console, caplog: pytest.LogCaptureFixtur
     web = hold.inner
     assert isinstance(web, WebSource)
     caplog.set_level("INFO", logger="tp-operator")
-    url = server.url.replace("http", "ws", 1).replace("/?", "/ws?")
+    url = ws_url(server.url)
 
     async def go() -> None:
         async with aiohttp.ClientSession() as s:
@@ -183,7 +188,7 @@ def test_one_driver_and_the_estop_rules(console, caplog: pytest.LogCaptureFixtur
 
 def test_bad_messages_are_dropped_and_counted_and_the_page_goes_on(console) -> None:
     server, _, bad, hold = console
-    url = server.url.replace("http", "ws", 1).replace("/?", "/ws?")
+    url = ws_url(server.url)
 
     async def go() -> None:
         async with aiohttp.ClientSession() as s:
@@ -224,7 +229,7 @@ def test_a_page_receives_state_images_and_events(image_format: str) -> None:
                            BadMessages(logging.getLogger("t")))  # fmt: skip
     server.start()
     server.attach(EStopHold(WebSource(0.5, 0.5, (0.5,), 0, 0.25)))
-    url = server.url.replace("http", "ws", 1).replace("/?", "/ws?")
+    url = ws_url(server.url)
     rgb = bytes(np.tile(np.arange(W, dtype=np.uint8), (H, 3, 1)).transpose(0, 2, 1).tobytes())
 
     async def go() -> None:
@@ -265,7 +270,7 @@ def test_a_page_that_reads_nothing_never_makes_a_queue(console) -> None:
     never reads: the publishing never waits, and the page holds at most the
     newest state, one image of each kind and the newest events."""
     server = console[0]
-    url = server.url.replace("http", "ws", 1).replace("/?", "/ws?")
+    url = ws_url(server.url)
     rgb = bytes(W * H * 3)
 
     async def go() -> None:
@@ -304,7 +309,7 @@ def test_a_port_in_use_is_a_one_line_config_error() -> None:
 
 def test_closing_the_console_closes_the_pages(console) -> None:
     server = console[0]
-    url = server.url.replace("http", "ws", 1).replace("/?", "/ws?")
+    url = ws_url(server.url)
 
     async def go() -> int | None:
         async with aiohttp.ClientSession() as s:

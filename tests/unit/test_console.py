@@ -19,7 +19,6 @@ from operator_site.web.control import (
     Drive,
     DriverSeat,
     EStopRequest,
-    MessageError,
     Resume,
     Speed,
     Take,
@@ -28,6 +27,7 @@ from operator_site.web.control import (
     state_message,
 )
 from tp_common.config import ConfigError, RunConfig, parse_config, split_bind
+from tp_common.wire import WireError
 
 POSE = np.zeros(3)
 
@@ -81,7 +81,7 @@ def test_parse_message_takes_every_valid_message() -> None:
     ],
 )
 def test_parse_message_refuses_bad_messages_with_a_reason(text: str, reason: str) -> None:
-    with pytest.raises(MessageError) as exc:
+    with pytest.raises(WireError) as exc:
         parse_message(text)
     assert exc.value.reason.startswith(reason), exc.value.reason
 

@@ -441,7 +441,7 @@
   }
 
   function sendAxes(force) {
-    if (!driving) return;
+    if (!driving || !hello || hello.source !== "web") return;  // the robot follows a path
     const [v, w] = axes();
     if (!force && v === lastSent[0] && w === lastSent[1]) return;
     send({ type: "drive", linear: v, angular: w });
