@@ -1,46 +1,25 @@
 """The paper's baseline: an EKF that fuses every delayed measurement as if it were
-current (filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter`)."""
+current.
+
+Its steps are :mod:`estimator.ekf3`'s, on plain floats, shared with the replay
+filter. It was filterpy's :class:`~filterpy.kalman.ExtendedKalmanFilter` with the
+unicycle model: the same filter (``tests/unit/test_estimator.py`` checks the two
+agree to 1e-9), but at about 100 µs a measurement for 500 measurements a second
+it was a fifth of the live operator's CPU.
+"""
 
 from __future__ import annotations
 
 from collections import deque
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
 
-from estimator import motion
+from estimator import ekf3, motion
 from estimator.base import EstimatorBase
+from estimator.ekf3 import Sym, Vec3
 
-_H = np.eye(3)
 #: Ticks of filtered history kept for :meth:`Ekf.estimate_at`.
 HISTORY_TICKS = 1024
-
-
-def _hjacobian(_x: np.ndarray) -> np.ndarray:
-    return _H
-
-
-def _hx(x: np.ndarray) -> np.ndarray:
-    return x
-
-
-def _residual(z: np.ndarray, zhat: np.ndarray) -> np.ndarray:
-    return motion.residual(z.reshape(3), zhat.reshape(3)).reshape(z.shape)
-
-
-class _UnicycleEkf(ExtendedKalmanFilter):
-    """filterpy's EKF with the unicycle model in place of its linear ``F x + B u``."""
-
-    def __init__(self) -> None:
-        super().__init__(dim_x=3, dim_z=3)
-        self._u = np.zeros(2)
-        self._dt_s = 0.0
-
-    def predict_x(self, u: object = 0) -> None:
-        """Replace filterpy's ``x = F x + B u`` by the unicycle step (``u`` unused:
-        the command is set before :meth:`predict` is called)."""
-        state = np.asarray(self.__dict__["x"]).reshape(3)
-        self.x = motion.step(state, self._u, self._dt_s).reshape(3, 1)
 
 
 class Ekf(EstimatorBase):
@@ -71,22 +50,21 @@ class Ekf(EstimatorBase):
         velocity_noise: tuple[float, ...] = motion.NO_VELOCITY_NOISE,
     ) -> None:
         super().__init__(max_lag=None, gate_chi2=gate_chi2)
-        self._Q = np.array(Q, dtype=float)
         self.velocity_noise = motion.velocity_alphas(velocity_noise)
-        self._f = _UnicycleEkf()
-        self._f.x = np.asarray(x0, dtype=float).reshape(3, 1).copy()
-        self._f.P = np.array(P0, dtype=float)
-        self._f.Q = np.array(Q, dtype=float)
-        self._f.R = np.array(R, dtype=float)
-        self._history: deque[np.ndarray] = deque(maxlen=HISTORY_TICKS)
+        self._x: Vec3 = (float(x0[0]), float(x0[1]), float(x0[2]))
+        self._P: Sym = ekf3.sym(np.asarray(P0, dtype=float))
+        self._q = ekf3.sym(np.asarray(Q, dtype=float))
+        self._r = ekf3.sym(np.asarray(R, dtype=float))
+        self._R = np.array(R, dtype=float)
+        self._history: deque[Vec3] = deque(maxlen=HISTORY_TICKS)
 
     @property
     def x(self) -> np.ndarray:
-        return self._f.x.reshape(3).copy()
+        return np.array(self._x)
 
     @property
     def P(self) -> np.ndarray:
-        return np.array(self._f.P)
+        return ekf3.full(self._P)
 
     def estimate_at(self, lag_steps: int) -> np.ndarray:
         """The filtered estimate of ``lag_steps`` ticks ago, as it was then."""
@@ -94,26 +72,21 @@ class Ekf(EstimatorBase):
             return self.x
         if not 0 < lag_steps <= len(self._history):
             raise ValueError(f"lag {lag_steps} outside the kept history")
-        return self._history[-lag_steps].copy()
+        return np.array(self._history[-lag_steps])
 
     def _predict(self, u: np.ndarray, dt_s: float) -> None:
-        x = self.x
-        self._history.append(x)
-        self._f._u = np.asarray(u, dtype=float)
-        self._f._dt_s = dt_s
-        self._f.F = motion.jacobian(x, self._f._u, dt_s)
-        if self.velocity_noise != motion.NO_VELOCITY_NOISE:
-            self._f.Q = motion.velocity_noise(
-                self._Q, float(x[2]), self._f._u, dt_s, self.velocity_noise
-            )
-        self._f.predict()
+        self._history.append(self._x)
+        ut = (float(u[0]), float(u[1]))
+        q = ekf3.process_noise(self._q, self._x, ut, dt_s, self.velocity_noise)
+        self._x, self._P = ekf3.predict(self._x, self._P, ut, dt_s, q)
 
     def _fuse(self, zs: np.ndarray, lags: list[int]) -> int:
         fused = 0
-        for z in zs:
-            S = np.asarray(self._f.P) + np.asarray(self._f.R)
-            if not self._gate(motion.residual(z, self.x), S):
+        for z in zs.tolist():
+            zt = (z[0], z[1], z[2])
+            S = ekf3.full(self._P) + self._R
+            if not self._gate(motion.residual(np.array(zt), np.array(self._x)), S):
                 continue
-            self._f.update(z.reshape(3, 1), _hjacobian, _hx, residual=_residual)
+            self._x, self._P = ekf3.update(self._x, self._P, zt, self._r)
             fused += 1
         return fused

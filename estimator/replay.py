@@ -17,30 +17,16 @@ import math
 
 import numpy as np
 
-from estimator import motion
+from estimator import ekf3, motion
 from estimator.base import EstimatorBase
-
-Sym = tuple[float, float, float, float, float, float]  # (P00, P01, P02, P11, P12, P22)
-
-
-def _sym(P: np.ndarray) -> Sym:
-    return (float(P[0, 0]), float(P[0, 1]), float(P[0, 2]),
-            float(P[1, 1]), float(P[1, 2]), float(P[2, 2]))  # fmt: skip
-
-
-def _full(P: Sym) -> np.ndarray:
-    a, b, c, d, e, f = P
-    return np.array([[a, b, c], [b, d, e], [c, e, f]])
+from estimator.ekf3 import Sym, full, sym
 
 
 class ReplayEkf(EstimatorBase):
     """EKF that re-filters from history when a late measurement arrives.
 
-    The replay runs O(lag) EKF steps per late measurement, so its inner loop is
-    written on plain floats (3-vectors and symmetric 3 x 3 matrices as
-    6-tuples): numpy's per-call overhead would make each 3 x 3 step ten times
-    slower. The model is the one of :mod:`estimator.motion` (mid-point unicycle
-    step and its Jacobian), spelled out.
+    The replay runs O(lag) EKF steps per late measurement, on the plain-float
+    steps of :mod:`estimator.ekf3` (the baseline EKF's own).
 
     Covariances are kept lazily, as :class:`~estimator.replay_dyn.ReplayDynEkf`
     keeps them: a replay needs them only up to the newest tick that has a
@@ -76,18 +62,17 @@ class ReplayEkf(EstimatorBase):
         super().__init__(max_lag=int(horizon_steps), gate_chi2=gate_chi2)
         self.N = int(horizon_steps)
         self.velocity_noise = motion.velocity_alphas(velocity_noise)
-        self._vn = self.velocity_noise != motion.NO_VELOCITY_NOISE
         self.Q = np.array(Q, dtype=float)
         self.R = np.array(R, dtype=float)
-        self._q = _sym(self.Q)
-        self._r = _sym(self.R)
+        self._q = sym(self.Q)
+        self._r = sym(self.R)
         self._dt_s = dt_s
         # Posteriors (after each tick's measurements) of the last N+2 ticks: the
         # prior of tick t is rebuilt from the posterior of t-1 and u[t-1], so
         # the tick before the oldest usable one is kept too.
         self._m = self.N + 2
         x0t = (float(x0[0]), float(x0[1]), float(x0[2]))
-        self._x0, self._P0 = x0t, _sym(np.asarray(P0, dtype=float))
+        self._x0, self._P0 = x0t, sym(np.asarray(P0, dtype=float))
         self._xs: list[tuple[float, float, float]] = [x0t] * self._m
         self._Ps: list[Sym] = [self._P0] * self._m
         self._us: list[tuple[float, float]] = [(0.0, 0.0)] * self._m
@@ -107,7 +92,7 @@ class ReplayEkf(EstimatorBase):
     @property
     def P(self) -> np.ndarray:
         self._cov_upto(self._tick)
-        return _full(self._Ps[self._tick % self._m])
+        return full(self._Ps[self._tick % self._m])
 
     def estimate_at(self, lag_steps: int) -> np.ndarray:
         """The smoothed-by-replay estimate of ``lag_steps`` ticks ago (0..N)."""
@@ -115,80 +100,12 @@ class ReplayEkf(EstimatorBase):
             raise ValueError(f"lag {lag_steps} outside 0..{self.N}")
         return np.array(self._xs[(self._tick - lag_steps) % self._m])
 
-    def _move(
-        self, x: tuple[float, float, float], u: tuple[float, float]
-    ) -> tuple[tuple[float, float, float], float, float]:
-        """The state after one :func:`motion.step`, and the two entries of its
-        Jacobian that are not those of the identity, ``a = F[0,2]`` and
-        ``b = F[1,2]`` (:func:`motion.jacobian`)."""
-        v, w = u
-        dt = self._dt_s
-        mid = x[2] + 0.5 * w * dt
-        c, s = math.cos(mid), math.sin(mid)
-        a, b = -v * dt * s, v * dt * c
-        return (x[0] + b, x[1] - a, motion.wrap_angle(x[2] + w * dt)), a, b
-
     def _step(
         self, x: tuple[float, float, float], P: Sym, u: tuple[float, float]
     ) -> tuple[tuple[float, float, float], Sym]:
-        """One predict: :meth:`_move` and ``F P F^T + Q``."""
-        xn, a, b = self._move(x, u)
-        P00, P01, P02, P11, P12, P22 = P
-        q = self._q
-        if self._vn:
-            vq = motion.velocity_noise_terms(x[2], u[0], u[1], self._dt_s, self.velocity_noise)
-            q = (q[0] + vq[0], q[1] + vq[1], q[2] + vq[2], q[3] + vq[3], q[4] + vq[4], q[5] + vq[5])
-        Pn = (
-            P00 + 2.0 * a * P02 + a * a * P22 + q[0],
-            P01 + a * P12 + b * P02 + a * b * P22 + q[1],
-            P02 + a * P22 + q[2],
-            P11 + 2.0 * b * P12 + b * b * P22 + q[3],
-            P12 + b * P22 + q[4],
-            P22 + q[5],
-        )
-        return xn, Pn
-
-    def _measure(
-        self, x: tuple[float, float, float], P: Sym, z: tuple[float, float, float]
-    ) -> tuple[tuple[float, float, float], Sym]:
-        """EKF update with H = I: ``K = P S^-1``, ``P -= K P`` (kept symmetric).
-
-        Written out entry by entry (``S^-1`` by its cofactors over the
-        determinant): this runs once per kept measurement per replay, the
-        innermost loop of the filter."""
-        P0, P1, P2, P3, P4, P5 = P
-        r = self._r
-        a, b, c = P0 + r[0], P1 + r[1], P2 + r[2]  # S = P + R
-        d, e, f = P3 + r[3], P4 + r[4], P5 + r[5]
-        A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
-        D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
-        det = a * A + b * B + c * C
-        # K = P S^-1, row by row (P and S^-1 are symmetric).
-        K00 = (P0 * A + P1 * B + P2 * C) / det
-        K01 = (P0 * B + P1 * D + P2 * E) / det
-        K02 = (P0 * C + P1 * E + P2 * F) / det
-        K10 = (P1 * A + P3 * B + P4 * C) / det
-        K11 = (P1 * B + P3 * D + P4 * E) / det
-        K12 = (P1 * C + P3 * E + P4 * F) / det
-        K20 = (P2 * A + P4 * B + P5 * C) / det
-        K21 = (P2 * B + P4 * D + P5 * E) / det
-        K22 = (P2 * C + P4 * E + P5 * F) / det
-        y0, y1, y2 = z[0] - x[0], z[1] - x[1], motion.wrap_angle(z[2] - x[2])
-        xn = (
-            x[0] + K00 * y0 + K01 * y1 + K02 * y2,
-            x[1] + K10 * y0 + K11 * y1 + K12 * y2,
-            motion.wrap_angle(x[2] + K20 * y0 + K21 * y1 + K22 * y2),
-        )
-        # The upper triangle of P - K P.
-        Pn = (
-            P0 - (K00 * P0 + K01 * P1 + K02 * P2),
-            P1 - (K00 * P1 + K01 * P3 + K02 * P4),
-            P2 - (K00 * P2 + K01 * P4 + K02 * P5),
-            P3 - (K10 * P1 + K11 * P3 + K12 * P4),
-            P4 - (K10 * P2 + K11 * P4 + K12 * P5),
-            P5 - (K20 * P2 + K21 * P4 + K22 * P5),
-        )
-        return xn, Pn
+        """One predict (:func:`estimator.ekf3.predict`) with this tick's process noise."""
+        q = ekf3.process_noise(self._q, x, u, self._dt_s, self.velocity_noise)
+        return ekf3.predict(x, P, u, self._dt_s, q)
 
     def _cov_upto(self, t: int) -> None:
         """Make the covariances of ticks up to ``t`` exact: each the predict of
@@ -208,7 +125,7 @@ class ReplayEkf(EstimatorBase):
         self._us[cur] = ut
         self._tick += 1
         nxt = self._tick % m
-        self._xs[nxt] = self._move(self._xs[cur], ut)[0]
+        self._xs[nxt] = ekf3.move(self._xs[cur], ut, self._dt_s)[0]
         self._meas[nxt] = []
         # The oldest kept covariance must stay usable (the ring is about to
         # overwrite the tick before it): keep the exact ones within the buffer
@@ -224,7 +141,7 @@ class ReplayEkf(EstimatorBase):
             # Gate against the estimate of that tick as it stands now.
             self._cov_upto(t)
             xt = np.array(self._xs[s])
-            if not self._gate(motion.residual(z, xt), _full(self._Ps[s]) + self.R):
+            if not self._gate(motion.residual(z, xt), full(self._Ps[s]) + self.R):
                 continue
             self._meas[s].append((float(z[0]), float(z[1]), float(z[2])))
             earliest = min(earliest, t)
@@ -254,14 +171,14 @@ class ReplayEkf(EstimatorBase):
             if t > t0:
                 x, P = self._step(x, P, self._us[(t - 1) % m])
             for z in self._meas[s]:
-                x, P = self._measure(x, P, z)
+                x, P = ekf3.update(x, P, z, self._r)
             self._xs[s], self._Ps[s] = x, P
         self._valid = last
         self._roll(x, last + 1)
 
     def _roll(self, x: tuple[float, float, float], t0: int) -> None:
         """Roll the state alone from ``x`` (the posterior of tick ``t0 - 1``)
-        through ticks t0..now, storing each. :meth:`_move`'s arithmetic (the same
+        through ticks t0..now, storing each. :func:`estimator.ekf3.move`'s arithmetic (the same
         operations, so the same numbers) written inline: this is the replay's
         hottest loop, and a call per tick would cost a third more."""
         m, dt, us, xs = self._m, self._dt_s, self._us, self._xs

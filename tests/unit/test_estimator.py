@@ -255,3 +255,36 @@ def test_closed_form_nis_matches_a_linear_solve() -> None:
         y = rng.normal(size=3)
         assert nis3(y, S) == pytest.approx(float(y @ np.linalg.solve(S, y)), rel=1e-8)
     assert nis3(np.ones(3), np.zeros((3, 3))) == math.inf
+
+
+def _residual31(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return motion.residual(a.ravel(), b.ravel()).reshape(3, 1)
+
+
+def test_the_baseline_ekf_is_filterpys_ekf_with_the_unicycle_model() -> None:
+    """The baseline's plain-float steps (estimator.ekf3) against filterpy's
+    ExtendedKalmanFilter given the same model: the same estimates and
+    covariances over 3,000 ticks of turning, with a measurement most ticks."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    class Reference(ExtendedKalmanFilter):  # type: ignore[misc]
+        def predict_x(self, u: object = 0) -> None:
+            self.x = motion.step(self.x.reshape(3), self.u_now, DT).reshape(3, 1)
+
+    rng = np.random.default_rng(11)
+    x0 = np.array([0.2, -0.1, 3.0])
+    ref = Reference(dim_x=3, dim_z=3)
+    ref.x, ref.P, ref.Q, ref.R = x0.reshape(3, 1).copy(), P0.copy(), Q.copy(), R.copy()
+    ekf = Ekf(x0, P0, Q, R)
+    for k in range(3000):
+        u = _u(k)
+        ref.u_now = u
+        ref.F = motion.jacobian(ref.x.reshape(3), u, DT)
+        ref.predict()
+        ekf.predict(u, DT)
+        if rng.random() < 0.8:
+            z = ekf.x + rng.normal(0, [2e-3, 2e-3, 1e-3])
+            ref.update(z.reshape(3, 1), lambda _x: np.eye(3), lambda x: x, residual=_residual31)
+            ekf.update(z, 0)
+        np.testing.assert_allclose(ekf.x, ref.x.ravel(), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(ekf.P, ref.P, rtol=1e-7, atol=1e-15)
