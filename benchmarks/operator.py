@@ -12,7 +12,7 @@ Three runs in one invocation, so the ratios are measured under the same load:
 
 * ``baseline``: only the delayed display (``measured``), no predicted view;
 * ``asekf``: the target's case: ``measured`` and ``asekf`` at N = 150, views on;
-* ``asekf+ekf``: the same with the filterpy EKF baseline as well (the default
+* ``asekf+ekf``: the same with the EKF baseline as well (the default
   live comparison).
 
 Printed per run: the operator's CPU share over the measured window (its main
