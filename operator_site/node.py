@@ -450,6 +450,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         # stay short inside the loop, as in the remote.
         gc.collect()
         gc.freeze()
+        station.timing.restart()  # the set-up above is not a command period
         loop.start(time.time_ns())
         _run(loop, station, stop, op.fuse_interval_s)
         gc.unfreeze()

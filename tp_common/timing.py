@@ -38,6 +38,14 @@ class RateLoop:
         self._next = time.monotonic() + self.period_s
         self._last = time.monotonic()
 
+    def restart(self) -> None:
+        """Start the clock now: the next deadline is a period from here, and the
+        next :meth:`record` measures its period from here (for a loop that
+        starts well after it was made; its set-up is not a period)."""
+        now = time.monotonic()
+        self._next = now + self.period_s
+        self._last = now
+
     def lateness_s(self) -> float:
         """How far past its scheduled start the current period is running (s, >= 0)."""
         return max(0.0, time.monotonic() - (self._next - self.period_s))

@@ -1,0 +1,28 @@
+"""The loop clock's period statistics."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from tp_common.timing import RateLoop
+
+
+def test_a_restart_keeps_the_set_up_out_of_the_periods() -> None:
+    """Made, then set up for a while, then run: the first period is measured
+    from the restart, not from when the clock was made."""
+    clock = RateLoop(50.0)
+    time.sleep(0.06)  # set-up: three periods long
+    clock.restart()
+    for _ in range(3):
+        time.sleep(0.02)
+        clock.record()
+    assert clock.max_period_s < 0.05
+    assert clock.deadline_misses == 0
+    # Without the restart the set-up is the longest period, and a miss.
+    plain = RateLoop(50.0)
+    time.sleep(0.06)
+    plain.record()
+    assert plain.max_period_s == pytest.approx(0.06, abs=0.03)
+    assert plain.deadline_misses == 1
