@@ -223,9 +223,13 @@ class ConsoleServer:
         for e in out.events:
             self._events.append((e.text, e.level))
             new = True
-        if new and not self._kicked and self._aio is not None:
+        aio = self._aio
+        if new and not self._kicked and aio is not None and not aio.is_closed():
             self._kicked = True
-            self._aio.call_soon_threadsafe(self._fanout)
+            try:
+                aio.call_soon_threadsafe(self._fanout)
+            except RuntimeError:  # the server's loop closed meanwhile: nobody to tell
+                pass
 
     def note_robot(self, stats: RemoteStats) -> None:
         """The robot's stats arrived (a Zenoh thread): its e-stop, its watchdog."""

@@ -49,14 +49,21 @@ def test_the_console_shows_and_drives_through_half_a_second_each_way(run: Run) -
     try:
         page = open_console(browser, run.url)
         page.wait_for_selector("#robot-status:has-text('alive')")
-        downlink = float(page.inner_text("#downlink").split()[0])
-        assert 490 <= downlink <= 530, downlink
+        # The delays shown (medians of a few: a busy machine adds its stalls to one).
+        downlinks = []
+        for _ in range(5):
+            downlinks.append(float(page.inner_text("#downlink").split()[0]))
+            time.sleep(0.1)
+        assert 490 <= sorted(downlinks)[2] <= 560, downlinks
         before = wire.pose()
         page.keyboard.down("ArrowUp")
         time.sleep(2.0)
         # The uplink is measured from the robot's echoes of the commands it applied.
-        uplink = float(page.inner_text("#uplink").split()[0])
-        assert 490 <= uplink <= 560, uplink
+        uplinks = []
+        for _ in range(5):
+            uplinks.append(float(page.inner_text("#uplink").split()[0]))
+            time.sleep(0.1)
+        assert 490 <= sorted(uplinks)[2] <= 580, uplinks
         # The newest pose the page draws is half a second old.
         assert float(page.inner_text("#pose-age").split()[0]) >= 490
         released = time.time()

@@ -185,12 +185,16 @@ def test_a_page_that_goes_silent_is_stopped_by_the_deadman(run: Run) -> None:
             await asyncio.sleep(1.0)  # holding the socket open, saying nothing
             return last
 
+    before = time.time()
     last = run_async(go)
-    cmds = wire.cmds_since(last)
-    first_zero = next(c[0] for c in cmds if c[1] == 0.0)
-    assert any(c[1] == pytest.approx(0.1) for c in cmds if c[0] < first_zero)  # it drove
+    # It drove (0.4 of the step's 0.25 m/s), then the deadman stopped it.
+    seen = [(round(c[0] - last, 3), c[1]) for c in wire.cmds_since(before)]
+    log = run.operator.text()[-2000:]
+    assert any(v == pytest.approx(0.1) for _, v in seen), (seen[:30], log)
+    drove = next(t for t, v in seen if v == pytest.approx(0.1))
+    first_zero = next(t for t, v in seen if t > drove and v == 0.0)
     timeout = run.cfg.operator.ui.deadman_timeout_s
-    assert timeout - 0.05 <= first_zero - last <= timeout + 0.1, first_zero - last
+    assert timeout - 0.05 <= first_zero <= timeout + 0.1, (first_zero, seen[:30], log)
     run.operator.wait_for("nothing from the driving page for 250 ms: stopping", 5)
 
 
@@ -258,8 +262,12 @@ def test_the_on_screen_stick_and_a_gamepad_drive_and_letting_go_stops(run: Run, 
     wire = run.wire
     page = open_console(browser, run.url)
     try:
+        first = page.locator("#stick").bounding_box()
+        page.wait_for_selector("#speed:has-text('speed')")
+        page.wait_for_selector("#error-asekf")
+        page.wait_for_selector("#robot-estop:has-text('reported')")
         box = page.locator("#stick").bounding_box()
-        assert box is not None
+        assert box is not None and box == first  # the panels filling in never move it
         cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
         page.mouse.move(cx, cy)
         page.mouse.down()
