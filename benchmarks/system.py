@@ -214,9 +214,11 @@ def probe_receiver(go: Any, done: Any, out: Any) -> None:
 
 def stall_detector(done: Any, out: Any) -> None:
     """The machine's own stalls: sleep 1 ms again and again at the highest
-    priority this user may take, and put the oversleeps (s) beyond 5 ms, with
-    the longest, on ``out``. A gap here is one no process of the run could
-    avoid (the VM or the kernel held every thread back)."""
+    priority this user may take, and put the oversleeps beyond 5 ms, with the
+    longest, on ``out``, each as its ``time.monotonic()`` interval (the clock is
+    the machine's: the operator's longest period is stamped with it too). A gap
+    here is one no process of the run could avoid (the VM or the kernel held
+    every thread back)."""
     try:
         os.nice(-20)
     except OSError:
@@ -226,12 +228,19 @@ def stall_detector(done: Any, out: Any) -> None:
     while not done.is_set():
         time.sleep(0.001)
         now = time.monotonic()
-        gap, last = now - last, now
+        gap = now - last
         worst = max(worst, gap)
         if gap > 0.005:
-            gaps.append(gap)
+            gaps.append((last + 0.001, now))  # what was stalled beyond the sleep
+        last = now
     out.put({"longest_gap_ms": worst * 1e3, "gaps_over_5ms": len(gaps),
-             "gaps_over_20ms": sum(1 for g in gaps if g > 0.02)})  # fmt: skip
+             "gaps_over_20ms": sum(1 for a, b in gaps if b - a > 0.019),
+             "intervals": gaps})  # fmt: skip
+
+
+def stalled_within(intervals: list[tuple[float, float]], t0: float, t1: float) -> float:
+    """How long (s) the machine was stalled inside ``[t0, t1]`` (monotonic s)."""
+    return sum(max(0.0, min(b, t1) - max(a, t0)) for a, b in intervals)
 
 
 def _busy() -> None:  # pragma: no cover - a competitor, killed from outside
@@ -307,7 +316,15 @@ def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> di
         print(text[-4000:], file=sys.stderr)
         raise SystemExit(f"{name}: the main job failed (exit {rc})")
     result = _measure(name, workdir, lines, sampler, probe_rows, (t_start, t_drive, t_done, t_end))
+    intervals = stalls.pop("intervals", [])
     result["machine_stalls"] = stalls
+    op = result["operator"]
+    end = op.pop("longest_period_end_monotonic_s", 0.0)
+    # The operator's longest period, and how much of it the whole machine was
+    # stalled for (what no process of the run could have avoided).
+    op["longest_period_machine_stall_ms"] = (
+        stalled_within(intervals, end - op["longest_period_ms"] * 1e-3, end) * 1e3 if end else None
+    )
     return result
 
 
@@ -365,6 +382,9 @@ def _measure(
         "driving_s": t_done - t_drive,
         "operator": {
             "longest_period_ms": metrics["loop"]["longest_period_ms"],
+            "longest_period_end_monotonic_s": metrics["loop"].get(
+                "longest_period_end_monotonic_s", 0.0
+            ),
             "ticks_caught_up": metrics["loop"]["ticks_caught_up"],
             "pose_to_estimate_ms": metrics["pose_to_estimate_latency_ms"],
         },
@@ -398,7 +418,13 @@ def _fmt(r: dict[str, Any], base: dict[str, Any] | None) -> str:
         f"CPU while driving: total {cpu['total']:.2f} cores{ratio(('cpu_driving_cores', 'total'))}"
         f" [{roles}]; whole run {r['cpu_whole_run_cores']['total']:.2f}",
         f"operator: longest period {op['longest_period_ms']:.1f} ms"
-        f"{ratio(('operator', 'longest_period_ms'))}, ticks caught up {op['ticks_caught_up']}",
+        f"{ratio(('operator', 'longest_period_ms'))}"
+        + (
+            f" (the whole machine stalled {stall:.1f} ms of it)"
+            if (stall := op.get("longest_period_machine_stall_ms")) is not None
+            else ""
+        )
+        + f", ticks caught up {op['ticks_caught_up']}",
         f"the machine's own stalls (a 1 ms sleeper at top priority): longest "
         f"{r['machine_stalls'].get('longest_gap_ms', float('nan')):.1f} ms, "
         f"{r['machine_stalls'].get('gaps_over_5ms', 0)} over 5 ms, "

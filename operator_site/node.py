@@ -535,6 +535,8 @@ def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
             "period_error_p50_ms": p50,
             "period_error_p99_ms": p99,
             "longest_period_ms": timing.max_period_s * 1e3,
+            # CLOCK_MONOTONIC at its end, the machine's clock: what else happened then.
+            "longest_period_end_monotonic_s": timing.max_period_end_s,
             "ticks_caught_up": loop.late_ticks,
             "commands_skipped": loop.skipped_commands,
             "wakes": station.wakes,

@@ -34,6 +34,10 @@ class RateLoop:
         self.iterations = 0
         self.deadline_misses = 0
         self.max_period_s = 0.0
+        #: ``time.monotonic()`` at the end of the longest period (s; the clock is
+        #: the machine's, shared by its processes: a benchmark can tell what else
+        #: happened in that period).
+        self.max_period_end_s = 0.0
         self._errors = np.zeros(keep)
         self._next = time.monotonic() + self.period_s
         self._last = time.monotonic()
@@ -62,6 +66,7 @@ class RateLoop:
             self.deadline_misses += 1
         if period > self.max_period_s:
             self.max_period_s = period
+            self.max_period_end_s = now
         return now
 
     def wait(self) -> None:

@@ -26,3 +26,18 @@ def test_a_restart_keeps_the_set_up_out_of_the_periods() -> None:
     plain.record()
     assert plain.max_period_s == pytest.approx(0.06, abs=0.03)
     assert plain.deadline_misses == 1
+
+
+def test_the_longest_period_is_stamped_with_the_machines_clock() -> None:
+    """A benchmark finds when the longest period was (to tell whether the whole
+    machine stalled then): its end is ``time.monotonic()`` of its record."""
+    clock = RateLoop(100.0)
+    clock.restart()
+    time.sleep(0.01)
+    clock.record()
+    time.sleep(0.05)  # the longest
+    t_long = clock.record()
+    time.sleep(0.01)
+    clock.record()
+    assert clock.max_period_end_s == t_long
+    assert clock.max_period_s == pytest.approx(0.05, abs=0.03)
