@@ -66,6 +66,7 @@ import numpy as np
 from estimator.base import Estimator
 from operator_site.estimators import make_estimators
 from operator_site.roundtrip import CommandTimeline
+from operator_site.shown import DISPLAYS, Shown, covariance_uncertainty_m, unseen_motion_m
 from operator_site.sources import CommandSource
 from tp_common.bounded import LruDict
 from tp_common.config import RunConfig
@@ -330,13 +331,21 @@ class OperatorLoop:
         self.sender = sender
         self.x0 = np.array([first_pose.x, first_pose.y, first_pose.yaw])
         delay_cdf = cfg.channel.downlink.delay.build().cdf
+        #: The display mode the source steers on, and the estimator it draws
+        #: (run whether or not it is compared).
+        self.display = DISPLAYS[source.display] if source.display is not None else None
+        names = tuple(cfg.estimator.run)
+        if self.display is not None and self.display.estimator not in names:
+            names += (self.display.estimator,)
         self.estimators: dict[str, Estimator] = make_estimators(
-            cfg.estimator, self.x0, self.dt_s, delay_cdf, jitter_s=LOOP_JITTER_S
+            cfg.estimator, self.x0, self.dt_s, delay_cdf, names, jitter_s=LOOP_JITTER_S
         )
         self.track_names = tuple(self.estimators)
         self.asekf = self.estimators.get("asekf")
-        #: The estimate a closed-loop source steers on and whose NIS is plotted.
+        #: The estimate whose NIS is plotted.
         self.ctl = self.asekf if self.asekf is not None else next(iter(self.estimators.values()))
+        #: What the source's display showed at the last command tick.
+        self.shown: Shown | None = None
         self.timeline = CommandTimeline(cfg.robot, self.dt_s, cfg.channel.uplink.delay.build())
         people = cfg.remote.room.people
         self.people = [ScriptedPath(p.path_m, p.speed_mps, loop=p.loop) for p in people]
@@ -370,7 +379,6 @@ class OperatorLoop:
         self._last_arrival_ns = first.arrived_ns
         self._age_s = 0.0
         self._commanding = False
-        self._control_pose = self.x0
         self._last_cmd = (0.0, 0.0)
         # Sessions of the robot seen, numbered: a pose's identity is (session, seq).
         self._sessions: LruDict[str, int] = LruDict(MAX_SESSIONS)
@@ -528,11 +536,14 @@ class OperatorLoop:
             return None
         source = self.source
         commanding = self._commanding = not self.link.robot_gone and not source.done
-        if send:
-            # Only a closed-loop source steers on a pose (the one its command lands at).
-            closed = commanding and source.name == "waypoints"
-            self._control_pose = timeline.landing(self.ctl.x) if closed else self.x0
-        v, w = source.next(self._control_pose) if commanding else (0.0, 0.0)
+        if send and commanding and self.display is not None:
+            # A source that steers on a pose sees its display as it is now.
+            self.shown = self._shown(tick)
+        shown = self.shown
+        if commanding:
+            v, w = source.next(shown.pose, shown) if shown is not None else source.next(self.x0)
+        else:
+            v, w = 0.0, 0.0
         if not send:  # a newer command tick is due too: this one is stale
             self.skipped_commands += 1
             timeline.sent(tick, -1, 0, self._last_cmd)
@@ -542,6 +553,27 @@ class OperatorLoop:
         self.commands.append((v, w))
         timeline.sent(tick, cmd.seq, cmd.stamp_ns, (v, w))
         return cmd
+
+    def _shown(self, tick: int) -> Shown:
+        """What the source's display shows in ``tick``, before its command
+        (:mod:`operator_site.shown`)."""
+        d = self.display
+        assert d is not None
+        est = self.estimators[d.estimator]
+        x = est.x
+        pose = self.timeline.landing(x) if d.landing else x
+        half = 0.5 * self.cfg.robot.base_length_m
+        uncertainty = covariance_uncertainty_m(est.P, half)
+        if d.of_the_past:
+            # The robot has moved since the pose was taken: by the commands it
+            # applied since then, and it will by those still in flight.
+            rec = self.recorder
+            i0 = max(0, round((self.link.newest_stamp - self.start_ns) / self._dt_ns))
+            uncertainty += unseen_motion_m(rec.applied[i0 : rec.n], self.dt_s, half)
+            ahead = self.timeline.landing(x)
+            uncertainty += float(np.hypot(*(ahead[:2] - x[:2])))
+            uncertainty += half * abs(math.remainder(float(ahead[2] - x[2]), math.tau))
+        return Shown(pose, tick * self.dt_s, self._age_s, uncertainty)
 
     def _next_cmd(self, now_ns: int, linear: float, angular: float, end: bool = False) -> CmdVel:
         cmd = CmdVel(self._seq, now_ns, linear, angular, self.sender, end)

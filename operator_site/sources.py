@@ -8,7 +8,15 @@
   ``teleop_twist_keyboard`` (works over SSH: it reads the terminal, not a
   window system);
 * :class:`WebSource`: teleoperation from the browser console
-  (:mod:`operator_site.web`): the keys, stick or gamepad the page holds.
+  (:mod:`operator_site.web`): the keys, stick or gamepad the page holds;
+* :class:`PursuitDriver` and :class:`MoveAndWaitDriver`: operator models, a
+  repeatable human driving a task (``[operator.task]``) on the pose a display
+  shows (:mod:`operator_site.shown`).
+
+A source that steers on a pose names the display mode it steers on
+(``display``; None: it steers on nothing); the loop hands it what that display
+shows (:class:`~operator_site.shown.Shown`) with each request. :data:`SOURCES`
+builds the source ``[operator] source`` names.
 
 :class:`EStopHold` wraps any of them for the console's e-stop: while it is
 engaged the source is not asked (a path pauses where it was) and the command
@@ -31,15 +39,18 @@ import termios
 import threading
 import time
 import tty
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
-from typing import Protocol, TextIO
+from typing import Any, Protocol, TextIO
 
 import numpy as np
 
 from estimator import motion
 from operator_site.paths import PlannedPath, raster_path
-from tp_common.config import ConfigError, OperatorConfig, RobotConfig
+from operator_site.shown import Shown
+from tp_common.config import COMMAND_SOURCES, ConfigError, OperatorConfig, RobotConfig
+from tp_common.task import read_task
 
 log = logging.getLogger("tp-operator")
 
@@ -49,10 +60,14 @@ class CommandSource(Protocol):
 
     #: Short name for logs and metrics.
     name: str
+    #: The display mode it steers on (:data:`operator_site.shown.DISPLAYS`);
+    #: None: it steers on no pose.
+    display: str | None
 
-    def next(self, pose: np.ndarray) -> tuple[float, float]:
+    def next(self, pose: np.ndarray, shown: Shown | None = None) -> tuple[float, float]:
         """The command (linear m/s, angular rad/s) of the next tick; ``pose`` (3,)
-        is where the robot is estimated to be when this command takes effect."""
+        is the pose of the source's display (``shown.pose``), ``shown`` what
+        that display shows (None for a source that steers on nothing)."""
         ...
 
     @property
@@ -68,12 +83,14 @@ class CommandSource(Protocol):
 class PathSource:
     """A planned path, one command per tick; pausing does not skip any of it."""
 
+    display: str | None = None
+
     def __init__(self, path: PlannedPath, name: str = "raster") -> None:
         self.name = name
         self._path = path
         self._i = 0
 
-    def next(self, pose: np.ndarray) -> tuple[float, float]:
+    def next(self, pose: np.ndarray, shown: Shown | None = None) -> tuple[float, float]:
         u = self._path.command(self._i)
         self._i += 1
         return u
@@ -136,6 +153,8 @@ class WaypointSource:
     """
 
     name = "waypoints"
+    #: It steers on the pose where the command sent now takes effect.
+    display: str | None = "landing"
 
     def __init__(
         self,
@@ -154,7 +173,7 @@ class WaypointSource:
         self._a = accel_mps2
         self.index = 0
 
-    def next(self, pose: np.ndarray) -> tuple[float, float]:
+    def next(self, pose: np.ndarray, shown: Shown | None = None) -> tuple[float, float]:
         while self.index < len(self.waypoints):
             dx, dy = self.waypoints[self.index] - pose[:2]
             dist = math.hypot(dx, dy)
@@ -233,6 +252,7 @@ class KeyboardSource:
     """
 
     name = "keyboard"
+    display: str | None = None
 
     def __init__(
         self,
@@ -299,7 +319,7 @@ class KeyboardSource:
             for ch in data.decode(errors="replace"):
                 self.press(ch)
 
-    def next(self, pose: np.ndarray) -> tuple[float, float]:
+    def next(self, pose: np.ndarray, shown: Shown | None = None) -> tuple[float, float]:
         with self._lock:
             v, w = self._dir
             if self._timeout > 0 and time.monotonic() - self._pressed_at > self._timeout:
@@ -359,6 +379,7 @@ class WebSource:
     """
 
     name = "web"
+    display: str | None = None
 
     def __init__(
         self,
@@ -440,7 +461,7 @@ class WebSource:
         """Whether the page must release everything before it drives again."""
         return not self._armed
 
-    def next(self, pose: np.ndarray) -> tuple[float, float]:
+    def next(self, pose: np.ndarray, shown: Shown | None = None) -> tuple[float, float]:
         with self._lock:
             a, w = self._axes
             if (a, w) != (0.0, 0.0) and self._clock() - self._last_s > self._timeout_s:
@@ -475,6 +496,7 @@ class EStopHold:
     def __init__(self, inner: CommandSource) -> None:
         self.inner = inner
         self.name = inner.name
+        self.display = inner.display
         #: "running", "engaged" or "cleared" (waiting for :meth:`resume`).
         self.state = "running"
 
@@ -493,10 +515,10 @@ class EStopHold:
         if self.state == "cleared":
             self.state = "running"
 
-    def next(self, pose: np.ndarray) -> tuple[float, float]:
+    def next(self, pose: np.ndarray, shown: Shown | None = None) -> tuple[float, float]:
         if self.state != "running":
             return 0.0, 0.0
-        return self.inner.next(pose)
+        return self.inner.next(pose, shown)
 
     @property
     def done(self) -> bool:
@@ -504,6 +526,127 @@ class EStopHold:
 
     def close(self) -> None:
         self.inner.close()
+
+
+class PursuitDriver:
+    """An operator model: a human-like driver tracking the next waypoint of a
+    course on the pose its display shows.
+
+    It sees the display as it was a reaction time ago (a person perceives,
+    decides and acts in about 0.25 s) and steers on that pose with the waypoint
+    source's law (turn toward the next waypoint, drive as the heading allows,
+    slow into the last one), within its speed limits. It does not adapt its
+    gain to the delay: an operator who does is the move-and-wait driver.
+    Before it has seen anything for a reaction time it sends zero; after
+    ``timeout_s`` of run time it gives up (``gave_up``; the task is not done).
+
+    Parameters
+    ----------
+    waypoints : (k, 2) the course (m).
+    display : the display mode it steers on (:data:`operator_site.shown.DISPLAYS`).
+    reaction_time_s : how old what it acts on is (s).
+    linear_mps, angular_radps : its speed limits.
+    tolerance_m, heading_gain_per_s, accel_mps2 : the waypoint law's
+        (:class:`WaypointSource`).
+    timeout_s : when it gives up (s of run time).
+    """
+
+    name = "pursuit"
+
+    def __init__(
+        self,
+        waypoints: np.ndarray,
+        display: str,
+        reaction_time_s: float,
+        linear_mps: float,
+        angular_radps: float,
+        tolerance_m: float,
+        heading_gain_per_s: float,
+        accel_mps2: float,
+        timeout_s: float,
+    ) -> None:
+        self.display: str | None = display
+        self.steer = WaypointSource(
+            waypoints, linear_mps, angular_radps, tolerance_m, heading_gain_per_s, accel_mps2
+        )
+        self.reaction_time_s = reaction_time_s
+        self.timeout_s = timeout_s
+        self.gave_up = False
+        self._seen: deque[Shown] = deque()
+
+    def perceive(self, shown: Shown) -> Shown | None:
+        """Take in what the display shows now; what the driver acts on: the
+        display as it was a reaction time ago (None before it has seen that long)."""
+        seen = self._seen
+        seen.append(shown)
+        due = shown.t_s - self.reaction_time_s + 1e-9
+        while len(seen) > 1 and seen[1].t_s <= due:
+            seen.popleft()
+        return seen[0] if seen[0].t_s <= due else None
+
+    def next(self, pose: np.ndarray, shown: Shown | None = None) -> tuple[float, float]:
+        if shown is None:
+            raise ValueError(f"the {self.name} driver steers on a display: it needs what it shows")
+        if shown.t_s > self.timeout_s and not self.steer.done:
+            if not self.gave_up:
+                log.warning("%s driver: gave up after %.0f s", self.name, self.timeout_s)
+            self.gave_up = True
+        if self.done:
+            return 0.0, 0.0
+        seen = self.perceive(shown)
+        return (0.0, 0.0) if seen is None else self.act(seen)
+
+    def act(self, seen: Shown) -> tuple[float, float]:
+        """The command for what the driver sees."""
+        return self.steer.next(seen.pose)
+
+    @property
+    def done(self) -> bool:
+        return self.steer.done or self.gave_up
+
+    def close(self) -> None:
+        pass
+
+
+class MoveAndWaitDriver(PursuitDriver):
+    """The pursuit driver with Ferrell's (1965) move-and-wait strategy: it stops
+    when what it sees may be too far from where the robot is (the display's
+    uncertainty above ``wait_uncertainty_m``) or is frozen (no pose for
+    ``wait_feedback_age_s``), and goes on once the uncertainty is below
+    ``resume_fraction`` of the threshold again and the display is live (the
+    hysteresis keeps it from chattering at the threshold). ``stops`` counts its
+    waits. On a display of now that is sure of itself it never waits: it is
+    then the pursuit driver.
+    """
+
+    name = "move_and_wait"
+
+    def __init__(
+        self,
+        *args: Any,
+        wait_uncertainty_m: float,
+        resume_fraction: float,
+        wait_feedback_age_s: float,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(*args, **kwargs)
+        self.wait_uncertainty_m = wait_uncertainty_m
+        self.resume_fraction = resume_fraction
+        self.wait_feedback_age_s = wait_feedback_age_s
+        self.waiting = False
+        self.stops = 0
+
+    def act(self, seen: Shown) -> tuple[float, float]:
+        live = seen.age_s <= self.wait_feedback_age_s
+        if self.waiting:
+            if not live or seen.uncertainty_m > self.resume_fraction * self.wait_uncertainty_m:
+                return 0.0, 0.0
+            self.waiting = False
+        elif not live or seen.uncertainty_m > self.wait_uncertainty_m:
+            self.waiting = True
+            self.stops += 1
+            return 0.0, 0.0
+        return super().act(seen)
 
 
 def _open_terminal() -> TextIO:
@@ -517,26 +660,23 @@ def _open_terminal() -> TextIO:
         ) from None
 
 
-def make_source(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandSource:
-    """The command source ``[operator] source`` names."""
-    if op.source == "raster":
-        return PathSource(raster_path(op.raster, robot, dt_s))
-    if op.source == "waypoints":
-        wp = op.waypoints
-        return WaypointSource(
-            read_waypoints(Path(wp.file)),
-            min(wp.linear_mps, robot.max_linear_mps),
-            min(wp.angular_radps, robot.max_angular_radps),
-            wp.tolerance_m,
-            wp.heading_gain_per_s,
-            0.5 * robot.max_linear_accel_mps2,
-        )
-    if op.source == "web":
-        ui = op.ui
-        return WebSource(
-            robot.max_linear_mps, robot.max_angular_radps, ui.speed_steps, ui.start_step,
-            ui.deadman_timeout_s,
-        )  # fmt: skip
+def _raster(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandSource:
+    return PathSource(raster_path(op.raster, robot, dt_s))
+
+
+def _waypoints(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandSource:
+    wp = op.waypoints
+    return WaypointSource(
+        read_waypoints(Path(wp.file)),
+        min(wp.linear_mps, robot.max_linear_mps),
+        min(wp.angular_radps, robot.max_angular_radps),
+        wp.tolerance_m,
+        wp.heading_gain_per_s,
+        0.5 * robot.max_linear_accel_mps2,
+    )
+
+
+def _keyboard(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandSource:
     kb = op.keyboard
     return KeyboardSource(
         kb.linear_mps, kb.angular_radps, robot.max_linear_mps, robot.max_angular_radps,
@@ -544,11 +684,70 @@ def make_source(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandS
     )  # fmt: skip
 
 
+def _web(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandSource:
+    ui = op.ui
+    return WebSource(
+        robot.max_linear_mps, robot.max_angular_radps, ui.speed_steps, ui.start_step,
+        ui.deadman_timeout_s,
+    )  # fmt: skip
+
+
+def _driver_args(op: OperatorConfig, robot: RobotConfig) -> tuple[Any, ...]:
+    """The pursuit law's arguments of ``[operator.task]``, within the robot's limits."""
+    t = op.task
+    return (
+        read_task(Path(t.file)).waypoints,
+        t.display,
+        t.reaction_time_s,
+        min(t.linear_mps, robot.max_linear_mps),
+        min(t.angular_radps, robot.max_angular_radps),
+        t.tolerance_m,
+        t.heading_gain_per_s,
+        0.5 * robot.max_linear_accel_mps2,
+        t.timeout_s,
+    )
+
+
+def _pursuit(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandSource:
+    return PursuitDriver(*_driver_args(op, robot))
+
+
+def _move_and_wait(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandSource:
+    t = op.task
+    return MoveAndWaitDriver(
+        *_driver_args(op, robot),
+        wait_uncertainty_m=t.wait_uncertainty_m,
+        resume_fraction=t.resume_fraction,
+        wait_feedback_age_s=t.wait_feedback_age_s,
+    )
+
+
+#: How each command source ``[operator] source`` may name is built from the
+#: operator's configuration, the robot's and the command period (s).
+SOURCES: dict[str, Callable[[OperatorConfig, RobotConfig, float], CommandSource]] = {
+    "raster": _raster,
+    "waypoints": _waypoints,
+    "keyboard": _keyboard,
+    "web": _web,
+    "pursuit": _pursuit,
+    "move_and_wait": _move_and_wait,
+}
+assert tuple(SOURCES) == COMMAND_SOURCES
+
+
+def make_source(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandSource:
+    """The command source ``[operator] source`` names."""
+    return SOURCES[op.source](op, robot, dt_s)
+
+
 __all__ = [
+    "SOURCES",
     "CommandSource",
     "EStopHold",
     "KeyboardSource",
+    "MoveAndWaitDriver",
     "PathSource",
+    "PursuitDriver",
     "WaypointSource",
     "WebSource",
     "make_source",

@@ -28,7 +28,7 @@ from typing import Protocol
 import numpy as np
 
 from estimator.motion import wrap_angle
-from remote_site.collisions import CollisionCounter
+from remote_site.collisions import COLLISION_QUIET_S, CollisionCounter
 from remote_site.noise import NormalBlocks
 from remote_site.odometry import Odometer
 from remote_site.safety import CommandGate
@@ -39,8 +39,6 @@ from tp_common.wire import BadMessages, Collision, Odometry, Pose, RemoteStats
 
 log = logging.getLogger("tp-remote")
 
-#: A contact with an obstacle that has not been touched for this long is a new collision (s).
-COLLISION_QUIET_S = 0.5
 #: How often contacts are looked at (Hz). At the robot's speeds (<= 0.5 m/s) a
 #: collision lasts far longer than 10 ms; looking every step would cost the loop
 #: about 3 % of its time for nothing.

@@ -443,8 +443,47 @@ class KeyboardConfig:
         _non_negative(self, "key_timeout_s")
 
 
+@dataclass(frozen=True)
+class TaskConfig:
+    """A task an operator model drives (``[operator.task]``): the task file, the
+    pose the model steers on and the model's human parameters (their sources in
+    ``config/default.toml``)."""
+
+    #: A task file (``config/tasks/*.toml``, :mod:`tp_common.task`); "": none.
+    file: str
+    #: The pose the operator model steers on: one of :data:`DISPLAY_MODES`.
+    display: str
+    reaction_time_s: float
+    linear_mps: float
+    angular_radps: float
+    heading_gain_per_s: float
+    tolerance_m: float
+    #: Move-and-wait: stop when the display's uncertainty exceeds this (m) ...
+    wait_uncertainty_m: float
+    #: ... or no pose has arrived for this long (s); go on when the uncertainty
+    #: is below ``resume_fraction`` of the threshold again.
+    wait_feedback_age_s: float
+    resume_fraction: float
+    #: The operator gives up after this long (s): the task is not completed.
+    timeout_s: float
+
+    def validate(self) -> None:
+        if self.display not in DISPLAY_MODES:
+            raise _FieldError("display", f"must be one of {', '.join(DISPLAY_MODES)}")
+        _non_negative(self, "reaction_time_s")
+        _positive(self, "linear_mps", "angular_radps", "heading_gain_per_s", "tolerance_m",
+                  "wait_uncertainty_m", "wait_feedback_age_s", "timeout_s")  # fmt: skip
+        if not 0.0 < self.resume_fraction <= 1.0:
+            raise _FieldError("resume_fraction", "must be in (0, 1]")
+
+
+#: The poses a display shows that an operator model can steer on
+#: (:data:`operator_site.shown.DISPLAYS`).
+DISPLAY_MODES = ("delayed", "ekf", "asekf", "asekf_dyn", "landing")
 #: The command sources the operator can drive with.
-COMMAND_SOURCES = ("raster", "waypoints", "keyboard", "web")
+COMMAND_SOURCES = ("raster", "waypoints", "keyboard", "web", "pursuit", "move_and_wait")
+#: The command sources that are operator models driving a task.
+TASK_DRIVERS = ("pursuit", "move_and_wait")
 #: How the console sends the camera frames and the predicted view to a page.
 IMAGE_FORMATS = ("raw", "jpeg")
 
@@ -542,6 +581,7 @@ class OperatorConfig:
     waypoints: WaypointsConfig
     keyboard: KeyboardConfig
     ui: ConsoleConfig
+    task: TaskConfig
 
     def validate(self) -> None:
         _positive(self, "rate_hz", "command_rate_hz", "display_rate_hz", "wait_for_robot_s",
@@ -555,6 +595,8 @@ class OperatorConfig:
             raise _FieldError("source", f"must be one of {', '.join(COMMAND_SOURCES)}")
         if self.source == "waypoints" and not self.waypoints.file:
             raise _FieldError("source", "waypoints needs [operator.waypoints] file")
+        if self.source in TASK_DRIVERS and not self.task.file:
+            raise _FieldError("source", f"{self.source} needs [operator.task] file")
 
     @property
     def dt_s(self) -> float:
@@ -887,7 +929,26 @@ def parse_config(
     raw = _merge(default, user)
     _steps_to_seconds(raw)
     _merge_calibration(raw, base_dir)
-    return _build_run(raw)
+    return with_task_room(_build_run(raw))
+
+
+def with_task_room(cfg: RunConfig) -> RunConfig:
+    """``cfg`` with the obstacles of its task file (``[operator.task] file``)
+    added to the room, so that every process of a run (the robot, the operator,
+    the offline lab) has the same room. Boxes whose name is in the room already
+    are not added again (a configuration written out and read back is the same)."""
+    if not cfg.operator.task.file:
+        return cfg
+    from tp_common.task import read_task  # the task module builds on this one
+
+    task = read_task(Path(cfg.operator.task.file))
+    room = cfg.remote.room
+    names = {b.name for b in room.boxes}
+    extra = tuple(b for b in task.boxes if b.name not in names)
+    if not extra:
+        return cfg
+    room = dataclasses.replace(room, boxes=room.boxes + extra)
+    return dataclasses.replace(cfg, remote=dataclasses.replace(cfg.remote, room=room))
 
 
 def _build_run(raw: dict[str, Any]) -> RunConfig:
@@ -969,6 +1030,7 @@ __all__ = [
     "RobotConfig",
     "RoomConfig",
     "RunConfig",
+    "TaskConfig",
     "ZenohConfig",
     "as_table",
     "default_config_path",
@@ -976,5 +1038,6 @@ __all__ = [
     "parse_config",
     "split_bind",
     "with_channel_update",
+    "with_task_room",
     "with_zenoh_overrides",
 ]

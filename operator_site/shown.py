@@ -1,0 +1,87 @@
+"""What a display shows an operator who steers on it: a pose, how old the
+feedback behind it is and how far the robot may be from it.
+
+An operator model (:class:`~operator_site.sources.PursuitDriver`,
+:class:`~operator_site.sources.MoveAndWaitDriver`) steers on one display mode
+(``[operator.task] display``); :data:`DISPLAYS` says what each mode shows, and
+:class:`~operator_site.loop.OperatorLoop` builds the :class:`Shown` of it at
+each command tick, live and in the offline lab alike.
+
+The uncertainty is how far a corner of the robot's footprint may be from where
+the display draws it (m):
+
+* for a display of *now* (an estimator's estimate, or the landing pose rolled
+  forward from it), 3 sigma of its covariance: ``3 sqrt(max eig P_xy)`` plus the
+  half length of the base times ``3 sqrt(P_yaw)``;
+* for the delayed pose (a picture of the past), also the distance the robot was
+  commanded to drive, and its corners to turn, since that pose was taken:
+  the operator knows it has been moving and that the picture has not caught up.
+
+An estimator that claims more certainty than it has (the EKF baseline, fusing
+late poses as if they were current) shows its own, too small, uncertainty: an
+operator steering on it trusts it as it does.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tp_common.config import DISPLAY_MODES
+
+
+@dataclass(frozen=True)
+class Shown:
+    """What the display shows at one command tick."""
+
+    #: The pose drawn (3,): x, y (m), yaw (rad).
+    pose: np.ndarray
+    #: Run time (s) of the tick.
+    t_s: float
+    #: Time since the newest pose arrived (s): a display this stale is frozen.
+    age_s: float
+    #: How far a corner of the footprint may be from where it is drawn (m).
+    uncertainty_m: float
+
+
+@dataclass(frozen=True)
+class Display:
+    """A display mode: the estimator whose state it draws, whether it rolls it
+    forward to where the command sent now lands, and whether it is a picture
+    of the past (the newest delayed pose) rather than an estimate of now."""
+
+    estimator: str
+    landing: bool = False
+    of_the_past: bool = False
+
+
+#: The display modes an operator model can steer on.
+DISPLAYS: dict[str, Display] = {
+    "delayed": Display("measured", of_the_past=True),
+    "ekf": Display("ekf"),
+    "asekf": Display("asekf"),
+    "asekf_dyn": Display("asekf_dyn"),
+    "landing": Display("asekf", landing=True),
+}
+assert tuple(DISPLAYS) == DISPLAY_MODES
+
+
+def covariance_uncertainty_m(P: np.ndarray, half_length_m: float) -> float:
+    """3 sigma of a pose covariance ``P`` (3, 3) at a corner of the footprint (m)."""
+    lam = float(np.linalg.eigvalsh(np.asarray(P)[:2, :2])[-1])
+    return 3.0 * (math.sqrt(max(lam, 0.0)) + half_length_m * math.sqrt(max(float(P[2, 2]), 0.0)))
+
+
+def unseen_motion_m(applied: np.ndarray, dt_s: float, half_length_m: float) -> float:
+    """How far a corner of the footprint moves under the commands ``applied``
+    (k, 2) (m/s, rad/s), one a tick of ``dt_s`` (s): the distance driven plus
+    the half length times the angle turned (m)."""
+    if len(applied) == 0:
+        return 0.0
+    a = np.abs(np.asarray(applied))
+    return float((a[:, 0].sum() + half_length_m * a[:, 1].sum()) * dt_s)
+
+
+__all__ = ["DISPLAYS", "Display", "Shown", "covariance_uncertainty_m", "unseen_motion_m"]
