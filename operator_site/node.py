@@ -52,7 +52,7 @@ import zenoh
 from operator_site.display import Display
 from operator_site.loop import SAMPLES_KEPT, Arrival, OperatorLoop, TickInput, TickOutput
 from operator_site.metrics import format_table
-from operator_site.report import evaluate, percentiles
+from operator_site.report import evaluate, percentiles, task_summary
 from operator_site.sources import CommandSource, EStopHold, WebSource, make_source
 from operator_site.views import Views
 from tp_common import jsonio
@@ -228,6 +228,12 @@ def run_operator(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> int
             f"view error (mean |pixel difference| against the true view, 0..255): "
             f"delayed pose {views['delayed_mean_px']:.2f}, AS-EKF {views['asekf_mean_px']:.2f} "
             f"({views['ratio_delayed_over_asekf']:.1f}x lower)",
+            flush=True,
+        )
+    task = extra.get("task")
+    if isinstance(task, dict):
+        print(
+            "task: " + ", ".join(f"{k} {v:.6g}" for k, v in task.items() if v is not None),
             flush=True,
         )
     print(f"recording: {result.rrd_path}  (open it with: rerun {result.rrd_path})", flush=True)
@@ -551,6 +557,9 @@ def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
     }
     if station.console is not None:
         summary["console"] = station.console.summary()
+    task = task_summary(loop)
+    if task is not None:
+        summary["task"] = task
     metrics_path = station.run_dir / "metrics.json"
     _write_atomic(metrics_path, jsonio.dumps(summary, indent=2))
     return RunResult(station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary)

@@ -7,12 +7,15 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from operator_site.loop import OperatorLoop
 from operator_site.metrics import interpolate_truth, pose_errors
+from operator_site.sources import EStopHold, MoveAndWaitDriver, PursuitDriver
 from tp_common.model.drive import DriveLimiter
+from tp_common.task import read_task, task_metrics
 from tp_common.trajectory import Trajectory
 
 
@@ -52,6 +55,31 @@ def evaluate(loop: OperatorLoop) -> Evaluation:
             traj = Trajectory(ref[seg], applied[seg][:-1], dt)
             return Evaluation(metrics, landing_rmse, traj, first_ok * dt)
     return Evaluation(metrics, landing_rmse, None)
+
+
+def task_summary(loop: OperatorLoop) -> dict[str, float] | None:
+    """The task metrics (:func:`tp_common.task.task_metrics`) of a run an operator
+    model drove, from the truth the operator received; None for other sources.
+
+    Times are from the run's tick 0 (the task's start); the people are where
+    the robot's simulation had them, its time at a truth stamp taken from the
+    newest pose's step (the robot's loop keeps real time)."""
+    src = loop.source
+    src = src.inner if isinstance(src, EStopHold) else src
+    if not isinstance(src, PursuitDriver):
+        return None
+    cfg = loop.cfg
+    stamps, truth, _ = loop.truth_arrays()
+    keep = stamps >= loop.start_ns
+    stamps, truth = stamps[keep], truth[keep]
+    link = loop.link
+    t_s = (stamps - loop.start_ns) * 1e-9
+    sim_t_s = link.newest_step * cfg.remote.dt_s + (stamps - link.newest_stamp) * 1e-9
+    task = read_task(Path(cfg.operator.task.file))
+    m = task_metrics(task, cfg.remote.room, cfg.robot, t_s, truth, completed=not src.gave_up,
+                     sim_t_s=sim_t_s)  # fmt: skip
+    m["driver_waits"] = float(src.stops if isinstance(src, MoveAndWaitDriver) else 0)
+    return m
 
 
 def landing_rmse_mm(

@@ -533,12 +533,18 @@ class PursuitDriver:
     course on the pose its display shows.
 
     It sees the display as it was a reaction time ago (a person perceives,
-    decides and acts in about 0.25 s) and steers on that pose with the waypoint
-    source's law (turn toward the next waypoint, drive as the heading allows,
-    slow into the last one), within its speed limits. It does not adapt its
-    gain to the delay: an operator who does is the move-and-wait driver.
-    Before it has seen anything for a reaction time it sends zero; after
-    ``timeout_s`` of run time it gives up (``gave_up``; the task is not done).
+    decides and acts in about 0.25 s) and steers on that pose toward the next
+    waypoint: it turns in proportion to the heading error, drives as fast as
+    the heading allows (``cos^2`` of the error, as the waypoint source) but no
+    faster than its turn-rate limit can make the arc through the waypoint (a
+    driver slows for a sharp turn rather than circle), turns in place when the
+    waypoint is behind, and slows into the last waypoint at half the robot's
+    deceleration. A waypoint is passed within
+    ``corner_m`` (a driver starts the next leg before the corner, as it cuts
+    it; the last one must be reached within ``tolerance_m``). It does not adapt
+    to the delay: the operator who does is the move-and-wait driver. Before it
+    has seen anything for a reaction time it sends zero; after ``timeout_s`` of
+    run time it gives up (``gave_up``: the task is not done).
 
     Parameters
     ----------
@@ -546,9 +552,11 @@ class PursuitDriver:
     display : the display mode it steers on (:data:`operator_site.shown.DISPLAYS`).
     reaction_time_s : how old what it acts on is (s).
     linear_mps, angular_radps : its speed limits.
-    tolerance_m, heading_gain_per_s, accel_mps2 : the waypoint law's
-        (:class:`WaypointSource`).
+    tolerance_m : the last waypoint is reached this close (m).
+    heading_gain_per_s : turn rate in place per radian of heading error (1/s).
+    accel_mps2 : the deceleration it plans into the last waypoint.
     timeout_s : when it gives up (s of run time).
+    corner_m : a waypoint before the last is passed this close (m).
     """
 
     name = "pursuit"
@@ -564,15 +572,43 @@ class PursuitDriver:
         heading_gain_per_s: float,
         accel_mps2: float,
         timeout_s: float,
+        corner_m: float = 0.3,
     ) -> None:
         self.display: str | None = display
-        self.steer = WaypointSource(
-            waypoints, linear_mps, angular_radps, tolerance_m, heading_gain_per_s, accel_mps2
-        )
+        self.waypoints = np.asarray(waypoints, dtype=float)
+        self.index = 0
         self.reaction_time_s = reaction_time_s
         self.timeout_s = timeout_s
         self.gave_up = False
+        self._v, self._w = linear_mps, angular_radps
+        self._tol, self._corner = tolerance_m, max(corner_m, tolerance_m)
+        self._k, self._a = heading_gain_per_s, accel_mps2
         self._seen: deque[Shown] = deque()
+
+    def steer(self, pose: np.ndarray) -> tuple[float, float]:
+        """Pure pursuit of the next waypoint from ``pose`` (3,)."""
+        n = len(self.waypoints)
+        while self.index < n:
+            dx, dy = self.waypoints[self.index] - pose[:2]
+            dist = math.hypot(dx, dy)
+            if dist > (self._tol if self.index == n - 1 else self._corner):
+                break
+            log.info("waypoint %d of %d reached", self.index + 1, n)
+            self.index += 1
+        else:
+            return 0.0, 0.0
+        alpha = motion.wrap_angle(math.atan2(dy, dx) - float(pose[2]))
+        w = max(-self._w, min(self._w, self._k * alpha))
+        if abs(alpha) >= math.pi / 2:  # behind: turn toward it in place
+            return 0.0, w
+        # As fast as the heading allows, and no faster than the turn-rate limit
+        # makes the arc through the waypoint (else it would circle it).
+        v = self._v * math.cos(alpha) ** 2
+        if alpha != 0.0:
+            v = min(v, self._w * dist / (2.0 * abs(math.sin(alpha))))
+        if self.index == n - 1:
+            v = min(v, math.sqrt(2.0 * self._a * max(0.0, dist - 0.5 * self._tol)))
+        return v, w
 
     def perceive(self, shown: Shown) -> Shown | None:
         """Take in what the display shows now; what the driver acts on: the
@@ -587,7 +623,7 @@ class PursuitDriver:
     def next(self, pose: np.ndarray, shown: Shown | None = None) -> tuple[float, float]:
         if shown is None:
             raise ValueError(f"the {self.name} driver steers on a display: it needs what it shows")
-        if shown.t_s > self.timeout_s and not self.steer.done:
+        if shown.t_s > self.timeout_s and self.index < len(self.waypoints):
             if not self.gave_up:
                 log.warning("%s driver: gave up after %.0f s", self.name, self.timeout_s)
             self.gave_up = True
@@ -598,11 +634,11 @@ class PursuitDriver:
 
     def act(self, seen: Shown) -> tuple[float, float]:
         """The command for what the driver sees."""
-        return self.steer.next(seen.pose)
+        return self.steer(seen.pose)
 
     @property
     def done(self) -> bool:
-        return self.steer.done or self.gave_up
+        return self.index >= len(self.waypoints) or self.gave_up
 
     def close(self) -> None:
         pass
@@ -705,6 +741,7 @@ def _driver_args(op: OperatorConfig, robot: RobotConfig) -> tuple[Any, ...]:
         t.heading_gain_per_s,
         0.5 * robot.max_linear_accel_mps2,
         t.timeout_s,
+        t.corner_m,
     )
 
 

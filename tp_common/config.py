@@ -466,13 +466,15 @@ class TaskConfig:
     resume_fraction: float
     #: The operator gives up after this long (s): the task is not completed.
     timeout_s: float
+    #: A waypoint before the last is passed this close (m).
+    corner_m: float
 
     def validate(self) -> None:
         if self.display not in DISPLAY_MODES:
             raise _FieldError("display", f"must be one of {', '.join(DISPLAY_MODES)}")
         _non_negative(self, "reaction_time_s")
         _positive(self, "linear_mps", "angular_radps", "heading_gain_per_s", "tolerance_m",
-                  "wait_uncertainty_m", "wait_feedback_age_s", "timeout_s")  # fmt: skip
+                  "wait_uncertainty_m", "wait_feedback_age_s", "timeout_s", "corner_m")  # fmt: skip
         if not 0.0 < self.resume_fraction <= 1.0:
             raise _FieldError("resume_fraction", "must be in (0, 1]")
 

@@ -59,15 +59,16 @@ from tp_common.config import (
     _convert,
 )
 
-#: A robot slower than this (m/s) and turning slower than :data:`REST_YAW_RATE_RADPS`
-#: is at rest. The truth has no noise, and the plant's disturbance acts on
-#: motion only, so a robot at rest reads exactly zero; the thresholds only
-#: separate a creeping end of a deceleration from motion.
-REST_SPEED_MPS = 0.01
-REST_YAW_RATE_RADPS = 0.02
-#: A rest this long (s) between motions is a stop: longer than the wheels'
-#: own settling in a reversal of the command (a few tens of ms at rest).
-STOP_MIN_S = 0.2
+#: A robot slower than this (m/s, a tenth of its top speed) and turning slower
+#: than :data:`REST_YAW_RATE_RADPS` is at rest: a driver who stops waits
+#: while the wheels run down (their lag, 0.15 s), and a robot creeping at the
+#: end of that is not driving.
+REST_SPEED_MPS = 0.05
+REST_YAW_RATE_RADPS = 0.05
+#: A rest this long (s) between motions is a stop (a pause of the driver:
+#: move-and-wait's waits last a round trip of the delay and a reaction time;
+#: a reversal of the command passes through rest in a few tens of ms).
+STOP_MIN_S = 0.1
 #: The metrics :func:`task_metrics` returns, in order.
 TASK_METRICS = (
     "completion_time_s",

@@ -21,7 +21,9 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import dataclasses
 import json
+import logging
 import math
 import multiprocessing
 import os
@@ -44,10 +46,13 @@ from threadpoolctl import threadpool_limits
 from operator_site.estimators import make_estimators, resolve_horizon
 from operator_site.metrics import pose_errors
 from operator_site.paths import raster_path
+from operator_site.shown import DISPLAYS
 from tp_common import jsonio
 from tp_common.cli import EXIT_USAGE
 from tp_common.config import (
+    DISPLAY_MODES,
     ESTIMATOR_NAMES,
+    TASK_DRIVERS,
     ConfigError,
     RunConfig,
     as_table,
@@ -55,6 +60,7 @@ from tp_common.config import (
 )
 from tp_common.model.plant import Plant
 from tp_common.session import free_port
+from tp_common.task import TASK_METRICS
 from tp_common.trajectory import Trajectory, TrajectoryError, read_trajectory, write_trajectory
 from tp_lab.offline import (
     applied_commands,
@@ -63,6 +69,7 @@ from tp_lab.offline import (
     run_estimators,
     simulate_trajectory,
 )
+from tp_lab.task import run_task_offline, task_config
 
 #: Names used in the printed Table 1.
 LABELS = {
@@ -106,6 +113,11 @@ class Experiment:
     moving_mean_steps: int
     scenarios: tuple[Scenario, ...]
     sweep_key: str | None
+    #: A task study (``[experiment] task``): the task file, the display modes
+    #: the operator model steers on, and the model (a task driver source).
+    task: str | None = None
+    displays: tuple[str, ...] = ()
+    driver: str = "move_and_wait"
 
 
 def _set_dotted(table: dict[str, Any], key: str, value: Any) -> dict[str, Any]:
@@ -192,6 +204,9 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
         "trajectory",
         "slip_std",
         "moving_mean_steps",
+        "task",
+        "displays",
+        "driver",
     }
     for k, v in e.items():
         if k not in allowed:
@@ -221,6 +236,22 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
     window = e.get("moving_mean_steps", 200)
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ConfigError("experiment.moving_mean_steps", window, "must be an integer >= 1")
+    task = e.get("task")
+    if task is not None and (not isinstance(task, str) or not task):
+        raise ConfigError("experiment.task", task, "must be a task file (config/tasks/*.toml)")
+    displays = tuple(e.get("displays", DISPLAY_MODES if task is not None else ()))
+    for d in displays:
+        if d not in DISPLAY_MODES:
+            raise ConfigError("experiment.displays", d, f"not one of {', '.join(DISPLAY_MODES)}")
+    driver = e.get("driver", "move_and_wait")
+    if driver not in TASK_DRIVERS:
+        raise ConfigError("experiment.driver", driver, f"not one of {', '.join(TASK_DRIVERS)}")
+    if task is not None:
+        # Every scenario's operator drives the task; a bad file stops here.
+        raw = copy.deepcopy(raw)
+        op = raw.setdefault("base", {}).setdefault("operator", {})
+        op["source"] = driver
+        op.setdefault("task", {})["file"] = task
     here = Path(where)
     scenarios, sweep_key = _parse_scenarios(raw, here.resolve().parent if here.is_file() else None)
     return Experiment(
@@ -233,6 +264,9 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
         moving_mean_steps=window,
         scenarios=tuple(scenarios),
         sweep_key=sweep_key,
+        task=task,
+        displays=displays,
+        driver=str(driver),
     )
 
 
@@ -830,6 +864,218 @@ def run_experiment(
         raise
 
 
+# -- the task study ----------------------------------------------------------------------
+
+#: Per scenario, per display mode, per seed: the task metrics of a run.
+TaskPerSeed = dict[str, dict[str, list[dict[str, float]]]]
+#: What results.json and results.csv give of each task run: the task metrics,
+#: whether the course was completed, and the move-and-wait driver's own count
+#: of its waits (the robot's ``stops`` are measured on the trajectory).
+TASK_COLUMNS = (*TASK_METRICS, "completed", "driver_waits")
+
+
+def _task_cfg(exp: Experiment, sc: Scenario, display: str) -> RunConfig:
+    """The scenario's configuration with the operator model on ``display``,
+    running only the estimator that display draws (the others cost time and
+    change nothing the model sees)."""
+    cfg = task_config(sc.cfg, display, exp.driver)
+    est = dataclasses.replace(cfg.estimator, run=(DISPLAYS[display].estimator,))
+    return dataclasses.replace(cfg, estimator=est)
+
+
+def run_task_job(exp: Experiment, sc: Scenario, display: str, seed: int) -> dict[str, float]:
+    """One offline task run: its task metrics."""
+    # The operator's link events ("feedback lost" before the first delayed
+    # pose arrives) are the run's, not the lab's: only errors are printed.
+    logging.getLogger("tp-operator").setLevel(logging.ERROR)
+    rng = _seed(seed, f"{sc.name}/{display}")
+    return run_task_offline(_task_cfg(exp, sc, display), rng).metrics
+
+
+def run_task_live(
+    exp: Experiment, sc: Scenario, display: str, seed: int, workdir: Path
+) -> dict[str, float]:
+    """One live task run of the real processes: the operator's task metrics."""
+    cfg = _task_cfg(exp, sc, display)
+    port = free_port()
+    table = as_table(cfg)
+    table["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{port}"
+    table["channel"]["seed"] = int(seed)
+    table["remote"]["seed"] = int(seed)
+    name = f"live-{sc.name}-{display}-{seed}"
+    table["operator"]["out_dir"] = str(workdir / name)
+    cfg_path = workdir / f"{name}.toml"
+    cfg_path.write_text(_to_toml(table))
+    proc = subprocess.run(
+        [sys.executable, "-m", "tp_common.launch", "--config", str(cfg_path)],
+        capture_output=True,
+        text=True,
+        timeout=cfg.operator.task.timeout_s + 120,
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"live run {name} failed:\n{proc.stderr[-2000:]}")
+    run_dir = next((workdir / name).iterdir())
+    summary = json.loads((run_dir / "metrics.json").read_text())
+    return {k: (math.nan if v is None else float(v)) for k, v in summary["task"].items()}
+
+
+def aggregate_task(exp: Experiment, per_seed: TaskPerSeed) -> dict[str, Any]:
+    """Mean, std and per-seed values of every task metric, per scenario and display mode."""
+    out: dict[str, Any] = {}
+    for sc in exp.scenarios:
+        displays = {}
+        for d in exp.displays:
+            runs = [r for r in per_seed[sc.name][d] if r]
+            displays[d] = {m: _stat([r[m] for r in runs]) for m in TASK_COLUMNS}
+        out[sc.name] = {
+            "label": sc.label,
+            "sweep_value": sc.sweep_value,
+            "delay_each_way_s": _delay_each_way_s(sc),
+            "downlink": as_table(sc.cfg.channel.downlink),
+            "uplink": as_table(sc.cfg.channel.uplink),
+            "displays": displays,
+        }
+    return out
+
+
+def _delay_each_way_s(sc: Scenario) -> float:
+    """The scenario's mean downlink delay (s): the x axis of the task figures."""
+    return float(sc.cfg.channel.downlink.delay.build().mean_s)
+
+
+def format_task_table(exp: Experiment, results: dict[str, Any]) -> str:
+    """The task study's table: per scenario and display mode, the task metrics'
+    means over seeds."""
+    head = (
+        f"{'delay each way':<15} {'display':<10} {'time s':>8} {'collisions':>10}"
+        f" {'path mm':>8} {'stops':>6} {'final mm':>9} {'done':>5}"
+    )
+    lines = [
+        f"Task {exp.task} ({exp.driver} driver): means over {exp.seeds} seed(s)",
+        head,
+        "-" * len(head),
+    ]
+    for sc in results.values():
+        for d, m in sc["displays"].items():
+            lines.append(
+                f"{sc['delay_each_way_s']:<15.2f} {d:<10} {m['completion_time_s']['mean']:>8.1f}"
+                f" {m['collisions']['mean']:>10.2f} {m['path_error_rmse_mm']['mean']:>8.0f}"
+                f" {m['stops']['mean']:>6.1f} {m['final_error_mm']['mean']:>9.0f}"
+                f" {m['completed']['mean'] * 100:>4.0f}%"
+            )
+    return "\n".join(lines)
+
+
+def write_task_figure(out: Path, exp: Experiment, results: dict[str, Any]) -> list[str]:
+    """``fig_task.png``: completion time, collisions, path error and stops against
+    the delay each way, one line per display mode (means, error bars: std over
+    seeds). Returns the file names."""
+    plt = _pyplot()
+    colors = _figure_colors()
+    display_color = {d: colors.get(DISPLAYS[d].estimator) for d in exp.displays}
+    display_color["landing"] = "#00b4b4"  # the display's cyan of the landing pose
+    display_color["asekf_dyn"] = "#8040c0"  # apart from the AS-EKF's blue
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), dpi=110)
+    panels = (
+        ("completion_time_s", "completion time (s)"),
+        ("collisions", "collisions (contact episodes)"),
+        ("path_error_rmse_mm", "path error RMSE (mm)"),
+        ("stops", "stops (move-and-wait pauses)"),
+    )
+    scs = sorted(results.values(), key=lambda sc: sc["delay_each_way_s"])
+    xs = [sc["delay_each_way_s"] for sc in scs]
+    for ax, (metric, title) in zip(axes.flat, panels, strict=True):
+        for d in exp.displays:
+            ys = [sc["displays"][d][metric]["mean"] for sc in scs]
+            es = [sc["displays"][d][metric]["std"] for sc in scs]
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=d, color=display_color[d])
+        ax.set_xlabel("delay each way (s)")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes.flat[0].legend(title="steering on", fontsize=8)
+    fig.suptitle(f"{exp.name}: {exp.driver} operator model, {exp.seeds} seed(s)")
+    fig.tight_layout()
+    fig.savefig(out / "fig_task.png")
+    plt.close(fig)
+    return ["fig_task.png"]
+
+
+def run_task_experiment(
+    exp: Experiment, out: Path, mode: str = "offline", force: bool = False
+) -> dict[str, Any]:
+    """Run every scenario, display mode and seed of a task study; write
+    results.json, results.csv and fig_task.png atomically into ``out``."""
+    if out.exists() and not force:
+        raise FileExistsError(f"{out} exists (an earlier run's results); use --force to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        jobs = [(sc, d, seed) for sc in exp.scenarios for d in exp.displays
+                for seed in range(exp.seeds)]  # fmt: skip
+        progress = Progress(len(jobs))
+        per_seed: TaskPerSeed = {
+            sc.name: {d: [{} for _ in range(exp.seeds)] for d in exp.displays}
+            for sc in exp.scenarios
+        }
+        if mode == "live":
+            for sc, d, seed in jobs:
+                per_seed[sc.name][d][seed] = run_task_live(exp, sc, d, seed, tmp)
+                progress.step(f"{sc.name} {d} seed {seed}")
+        else:
+            workers = max(1, min(len(jobs), os.cpu_count() or 1))
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_one_blas_thread) as pool:
+                # The long runs (the longest delays) first, so the pool does not
+                # end on one with the other worker idle.
+                order = sorted(jobs, key=lambda j: -_delay_each_way_s(j[0]))
+                futures = {pool.submit(run_task_job, exp, sc, d, seed): (sc, d, seed)
+                           for sc, d, seed in order}  # fmt: skip
+                try:
+                    for fut in as_completed(futures):
+                        sc, d, seed = futures[fut]
+                        per_seed[sc.name][d][seed] = fut.result()
+                        progress.step(f"{sc.name} {d} seed {seed}")
+                except BaseException:
+                    pool.shutdown(cancel_futures=True)
+                    raise
+        results = aggregate_task(exp, per_seed)
+        report: dict[str, Any] = {
+            "schema": 1,
+            "experiment": exp.name,
+            "mode": mode,
+            "seeds": exp.seeds,
+            "task": exp.task,
+            "driver": exp.driver,
+            "displays": list(exp.displays),
+            "scenarios": results,
+        }
+        (tmp / "results.json").write_text(jsonio.dumps(report, indent=2, sort_keys=True) + "\n")
+        with (tmp / "results.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["scenario", "display", "seed", *TASK_COLUMNS])
+            for sc in exp.scenarios:
+                for d in exp.displays:
+                    for seed, r in enumerate(per_seed[sc.name][d]):
+                        w.writerow([sc.name, d, seed, *(r.get(m) for m in TASK_COLUMNS)])
+        write_task_figure(tmp, exp, results)
+        for p in tmp.glob("live-*"):
+            if p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+        if out.exists():
+            old = out.with_name(out.name + ".old")
+            os.replace(out, old)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+        return report
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``tp-experiment``."""
     parser = argparse.ArgumentParser(prog="tp-experiment", description=__doc__.splitlines()[0])
@@ -855,6 +1101,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     out = args.out or Path("runs") / f"{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     t0 = time.monotonic()
+    if exp.task is not None:
+        try:
+            task_report = run_task_experiment(exp, out, args.mode, args.force)
+        except FileExistsError as exc:
+            print(f"tp-experiment: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        print(format_task_table(exp, task_report["scenarios"]))
+        print(f"results: {out}/results.json  ({time.monotonic() - t0:.1f} s)")
+        return 0
     try:
         report = run_experiment(exp, out, args.mode, recorded, args.force)
     except FileExistsError as exc:

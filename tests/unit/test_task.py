@@ -88,7 +88,7 @@ def test_a_pause_of_a_second_is_a_stop_a_hesitation_is_not() -> None:
     two = np.vstack([_line(0.0, 0.5, 0.5), _rest(np.array([0.5, 0, 0]), 1.0),
                      _line(0.5, 1.0, 0.5), _rest(mid, 0.5), _line(1.0, 2.0, 0.5)])  # fmt: skip
     assert _metrics(task, two)["stops"] == 2
-    brief = np.vstack([_line(0.0, 1.0, 0.5), _rest(mid, 0.1), _line(1.0, 2.0, 0.5)])
+    brief = np.vstack([_line(0.0, 1.0, 0.5), _rest(mid, 0.05), _line(1.0, 2.0, 0.5)])
     assert _metrics(task, brief)["stops"] == 0
     # The completion time counts the pause (the robot arrives 1 s later).
     assert _metrics(task, one)["completion_time_s"] == pytest.approx(5.0, abs=3 * DT)
