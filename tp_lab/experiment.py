@@ -883,6 +883,15 @@ def _task_cfg(exp: Experiment, sc: Scenario, display: str) -> RunConfig:
     return dataclasses.replace(cfg, estimator=est)
 
 
+def with_driver(exp: Experiment, driver: str) -> Experiment:
+    """A task study ``exp`` with the operator model ``driver`` in every scenario."""
+    scenarios = tuple(
+        dataclasses.replace(sc, cfg=task_config(sc.cfg, sc.cfg.operator.task.display, driver))
+        for sc in exp.scenarios
+    )
+    return dataclasses.replace(exp, driver=driver, scenarios=scenarios)
+
+
 def run_task_job(exp: Experiment, sc: Scenario, display: str, seed: int) -> dict[str, float]:
     """One offline task run: its task metrics."""
     # The operator's link events ("feedback lost" before the first delayed
@@ -943,6 +952,16 @@ def _delay_each_way_s(sc: Scenario) -> float:
     return float(sc.cfg.channel.downlink.delay.build().mean_s)
 
 
+def _cell(stat: dict[str, Any], width: int, digits: int, scale: float = 1.0) -> str:
+    """A table cell of a statistic's mean; ``-`` for none (null in results.json,
+    NaN in memory): a completion time of runs not completed, a final error of
+    a course without a stop mark."""
+    v = stat["mean"]
+    if v is None or not math.isfinite(v):
+        return f"{'-':>{width}}"
+    return f"{v * scale:>{width}.{digits}f}"
+
+
 def format_task_table(exp: Experiment, results: dict[str, Any]) -> str:
     """The task study's table: per scenario and display mode, the task metrics'
     means over seeds."""
@@ -955,13 +974,14 @@ def format_task_table(exp: Experiment, results: dict[str, Any]) -> str:
         head,
         "-" * len(head),
     ]
-    for sc in results.values():
-        for d, m in sc["displays"].items():
+    for sc in sorted(results.values(), key=lambda sc: sc["delay_each_way_s"]):
+        for d in exp.displays:
+            m = sc["displays"][d]
             lines.append(
-                f"{sc['delay_each_way_s']:<15.2f} {d:<10} {m['completion_time_s']['mean']:>8.1f}"
-                f" {m['collisions']['mean']:>10.2f} {m['path_error_rmse_mm']['mean']:>8.0f}"
-                f" {m['stops']['mean']:>6.1f} {m['final_error_mm']['mean']:>9.0f}"
-                f" {m['completed']['mean'] * 100:>4.0f}%"
+                f"{sc['delay_each_way_s']:<15.2f} {d:<10}"
+                f" {_cell(m['completion_time_s'], 8, 1)} {_cell(m['collisions'], 10, 2)}"
+                f" {_cell(m['path_error_rmse_mm'], 8, 0)} {_cell(m['stops'], 6, 1)}"
+                f" {_cell(m['final_error_mm'], 9, 0)} {_cell(m['completed'], 4, 0, 100.0)}%"
             )
     return "\n".join(lines)
 
@@ -1085,6 +1105,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, help="number of seeds (overrides the file)")
     parser.add_argument("--trajectory", type=Path, help="a recorded trajectory CSV to use offline")
     parser.add_argument("--force", action="store_true", help="replace an existing --out directory")
+    parser.add_argument(
+        "--driver", choices=TASK_DRIVERS, help="a task study's operator model (overrides the file)"
+    )
     args = parser.parse_args(argv)
     threadpool_limits(1)
     try:
@@ -1093,6 +1116,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.seeds < 1:
                 raise ConfigError("--seeds", args.seeds, "must be >= 1")
             exp = Experiment(**{**exp.__dict__, "seeds": args.seeds})
+        if args.driver is not None:
+            if exp.task is None:
+                raise ConfigError("--driver", args.driver, "needs a task study ([experiment] task)")
+            exp = with_driver(exp, args.driver)
         recorded = read_trajectory(args.trajectory) if args.trajectory else None
         if recorded is None and exp.trajectory != "raster":
             recorded = read_trajectory(exp.trajectory)

@@ -71,3 +71,27 @@ def test_a_bad_display_in_a_task_experiment_is_refused() -> None:
         parse_experiment({"experiment": {"task": "config/tasks/stop.toml", "displays": ["x"]}})
     with pytest.raises(ConfigError, match=r"operator\.task\.file"):
         parse_experiment({"experiment": {"task": "config/tasks/missing.toml"}})
+
+
+def test_driver_override_applies_to_every_scenario_and_needs_a_task_study(capsys) -> None:
+    from tp_lab.experiment import main, with_driver
+
+    exp = with_driver(load_experiment("config/experiments/task.toml"), "pursuit")
+    assert exp.driver == "pursuit"
+    assert all(sc.cfg.operator.source == "pursuit" for sc in exp.scenarios)
+    assert main(["config/experiments/table1.toml", "--driver", "pursuit"]) == 2
+    assert "--driver" in capsys.readouterr().err
+
+
+def test_the_task_table_marks_runs_not_completed() -> None:
+    from tp_lab.experiment import format_task_table
+
+    exp = load_experiment("config/experiments/task_live.toml")
+    stat = {"mean": 1.0, "std": 0.0, "per_seed": [1.0]}
+    gave_up = {**stat, "mean": None}
+    row = {"completion_time_s": gave_up, "collisions": stat, "path_error_rmse_mm": stat,
+           "stops": stat, "final_error_mm": stat, "completed": {**stat, "mean": 0.0}}  # fmt: skip
+    results = {"d0": {"delay_each_way_s": 0.0, "displays": dict.fromkeys(exp.displays, row)}}
+    lines = format_task_table(exp, results).splitlines()[3:]
+    assert len(lines) == len(exp.displays)
+    assert all(line.split()[2] == "-" and line.endswith("0%") for line in lines)
