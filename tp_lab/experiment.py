@@ -69,7 +69,6 @@ from tp_lab.offline import (
     run_estimators,
     simulate_trajectory,
 )
-from tp_lab.task import run_task_offline, task_config
 
 #: Names used in the printed Table 1.
 LABELS = {
@@ -878,6 +877,8 @@ def _task_cfg(exp: Experiment, sc: Scenario, display: str) -> RunConfig:
     """The scenario's configuration with the operator model on ``display``,
     running only the estimator that display draws (the others cost time and
     change nothing the model sees)."""
+    from tp_lab.task import task_config  # it imports pybullet (the room): not for a bad file
+
     cfg = task_config(sc.cfg, display, exp.driver)
     est = dataclasses.replace(cfg.estimator, run=(DISPLAYS[display].estimator,))
     return dataclasses.replace(cfg, estimator=est)
@@ -885,6 +886,8 @@ def _task_cfg(exp: Experiment, sc: Scenario, display: str) -> RunConfig:
 
 def with_driver(exp: Experiment, driver: str) -> Experiment:
     """A task study ``exp`` with the operator model ``driver`` in every scenario."""
+    from tp_lab.task import task_config
+
     scenarios = tuple(
         dataclasses.replace(sc, cfg=task_config(sc.cfg, sc.cfg.operator.task.display, driver))
         for sc in exp.scenarios
@@ -897,6 +900,8 @@ def run_task_job(exp: Experiment, sc: Scenario, display: str, seed: int) -> dict
     # The operator's link events ("feedback lost" before the first delayed
     # pose arrives) are the run's, not the lab's: only errors are printed.
     logging.getLogger("tp-operator").setLevel(logging.ERROR)
+    from tp_lab.task import run_task_offline
+
     rng = _seed(seed, f"{sc.name}/{display}")
     return run_task_offline(_task_cfg(exp, sc, display), rng).metrics
 
