@@ -24,6 +24,7 @@ from typing import Any
 
 from tp_common.model.delays import DELAY_MODELS, TRACE_MODES, DelayModel, make_delay
 from tp_common.model.loss import LOSS_MODELS, LossModel, make_loss
+from tp_common.ros2.rmw import check_namespace, fully_qualified
 from tp_common.wire import MAX_PAYLOAD_BYTES, MAX_TRUTH_BATCH
 
 
@@ -257,10 +258,15 @@ class RemoteConfig:
     #: Which of ``plants`` the simulated robot is.
     plant: str
     plants: PlantProfiles
+    #: What the robot speaks: "native" (docs/protocol.md) or "ros2" (a ROS 2 node over
+    #: rmw_zenoh's wire, ``[ros2]``, docs/ros2.md).
+    interface: str = "native"
 
     def validate(self) -> None:
         if self.plant not in PLANT_PROFILES:
             raise _FieldError("plant", f"must be one of {', '.join(PLANT_PROFILES)}")
+        if self.interface not in INTERFACES:
+            raise _FieldError("interface", f"must be one of {', '.join(INTERFACES)}")
         _positive(self, "rate_hz", "watchdog_timeout_s", "wheel_diameter_ratio", "wheelbase_scale",
                   "camera_width_px", "camera_height_px", "truth_rate_hz")  # fmt: skip
         if self.truth_rate_hz > self.rate_hz:
@@ -400,6 +406,13 @@ class ChannelConfig:
     uplink: LinkConfig
     downlink: LinkConfig
     control: ControlConfig
+    #: "native": forward the native keys; "ros2": forward ROS 2 domain ``[ros2] domain_id``
+    #: (the robot's) to ``operator_domain_id`` and ``cmd_vel`` back, besides the native keys.
+    interface: str = "native"
+
+    def validate(self) -> None:
+        if self.interface not in INTERFACES:
+            raise _FieldError("interface", f"must be one of {', '.join(INTERFACES)}")
 
 
 @dataclass(frozen=True)
@@ -542,8 +555,13 @@ class OperatorConfig:
     waypoints: WaypointsConfig
     keyboard: KeyboardConfig
     ui: ConsoleConfig
+    #: "native" or "ros2": publish ``/cmd_vel`` and fuse ``[ros2] pose_topic`` in domain
+    #: ``[ros2] operator_domain_id``.
+    interface: str = "native"
 
     def validate(self) -> None:
+        if self.interface not in INTERFACES:
+            raise _FieldError("interface", f"must be one of {', '.join(INTERFACES)}")
         _positive(self, "rate_hz", "command_rate_hz", "display_rate_hz", "wait_for_robot_s",
                   "feedback_timeout_s")  # fmt: skip
         _non_negative(self, "settle_s", "view_rate_hz", "view_error_rate_hz", "fuse_interval_s")
@@ -662,6 +680,72 @@ class EstimatorConfig:
             raise _FieldError("command_gains", "must be 2 numbers > 0 (linear, angular)")
 
 
+#: What a process may speak (``[remote]``, ``[channel]``, ``[operator]`` ``interface``).
+INTERFACES = ("native", "ros2")
+#: Velocity command types the robot takes and the operator sends in ROS 2 mode.
+ROS2_TWIST_TYPES = ("geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped")
+#: Pose types the operator can fuse in ROS 2 mode (motion capture, AMCL, odometry).
+ROS2_POSE_TYPES = (
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "nav_msgs/msg/Odometry",
+)
+#: ``ROS_DOMAIN_ID``'s range.
+MAX_ROS2_DOMAIN_ID = 232
+
+
+@dataclass(frozen=True)
+class Ros2Config:
+    """The ROS 2 interface (``[ros2]``, docs/ros2.md): domains, names and message types."""
+
+    #: The robot's ROS 2 domain (``ROS_DOMAIN_ID``).
+    domain_id: int = 0
+    #: The operator's domain: the channel forwards the robot's topics into it (delayed) and
+    #: ``cmd_vel`` back; with no channel between them, set it to ``domain_id``.
+    operator_domain_id: int = 1
+    #: The robot's node namespace ("" or e.g. "robot1"): its topics live under it.
+    namespace: str = ""
+    #: The type of ``/cmd_vel``.
+    cmd_vel_type: str = "geometry_msgs/msg/Twist"
+    #: The pose the operator fuses (relative to the namespace) and its type.
+    pose_topic: str = "pose"
+    pose_type: str = "geometry_msgs/msg/PoseStamped"
+    #: The ground truth the operator scores against, read in the robot's domain (never
+    #: delayed); "" when there is none (a real robot).
+    truth_topic: str = "ground_truth/pose"
+    #: Frames: the world (pose, truth), the odometry's and the robot's body.
+    world_frame: str = "map"
+    odom_frame: str = "odom"
+    base_frame: str = "base_link"
+    camera_frame: str = "camera_link"
+    #: false for Humble robots: keys carry "TypeHashNotSupported" instead of RIHS01 hashes.
+    type_hashes: bool = True
+    #: true for Jazzy < 0.2.4 and Humble < 0.1.2: the old keyed attachment.
+    legacy_attachment: bool = False
+
+    def validate(self) -> None:
+        for name in ("domain_id", "operator_domain_id"):
+            if not 0 <= getattr(self, name) <= MAX_ROS2_DOMAIN_ID:
+                raise _FieldError(name, f"must be in 0..{MAX_ROS2_DOMAIN_ID}")
+        try:
+            check_namespace(self.namespace)
+        except ValueError:
+            raise _FieldError("namespace", "must be a ROS 2 namespace (e.g. robot1)") from None
+        for name in ("pose_topic", "truth_topic"):
+            try:
+                if getattr(self, name) or name == "pose_topic":
+                    fully_qualified("", getattr(self, name))
+            except ValueError:
+                raise _FieldError(name, "must be a ROS 2 topic name (e.g. pose)") from None
+        if self.cmd_vel_type not in ROS2_TWIST_TYPES:
+            raise _FieldError("cmd_vel_type", f"must be one of {', '.join(ROS2_TWIST_TYPES)}")
+        if self.pose_type not in ROS2_POSE_TYPES:
+            raise _FieldError("pose_type", f"must be one of {', '.join(ROS2_POSE_TYPES)}")
+        for name in ("world_frame", "odom_frame", "base_frame", "camera_frame"):
+            if not getattr(self, name):
+                raise _FieldError(name, "must not be empty")
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """A whole run: every section of the TOML file."""
@@ -672,6 +756,7 @@ class RunConfig:
     channel: ChannelConfig
     operator: OperatorConfig
     estimator: EstimatorConfig
+    ros2: Ros2Config = dataclasses.field(default_factory=Ros2Config)
 
 
 def default_config_path() -> Path:
@@ -898,6 +983,8 @@ def _build_run(raw: dict[str, Any]) -> RunConfig:
     kwargs = {}
     for f in dataclasses.fields(RunConfig):
         if f.name not in raw:
+            if f.default_factory is not dataclasses.MISSING:
+                continue
             raise ConfigError(f.name, None, "missing section")
         kwargs[f.name] = _convert(raw[f.name], hints[f.name], f.name)
     return RunConfig(**kwargs)
@@ -968,6 +1055,7 @@ __all__ = [
     "RemoteConfig",
     "RobotConfig",
     "RoomConfig",
+    "Ros2Config",
     "RunConfig",
     "ZenohConfig",
     "as_table",
