@@ -535,6 +535,19 @@ class ConsoleConfig:
 
 
 @dataclass(frozen=True)
+class RecordConfig:
+    """What a run records beside the display's ``operator.rrd`` (``[operator.record]``)."""
+
+    #: Write ``run.mcap`` (the run as ROS 2 messages, docs/ros2.md) in the run directory.
+    mcap: bool = True
+    #: How often ``run.mcap`` is flushed to disk (s): the most a killed run loses.
+    mcap_flush_period_s: float = 1.0
+
+    def validate(self) -> None:
+        _positive(self, "mcap_flush_period_s")
+
+
+@dataclass(frozen=True)
 class OperatorConfig:
     """The operator site: command rate, command source, display, faults, outputs."""
 
@@ -558,6 +571,7 @@ class OperatorConfig:
     #: "native" or "ros2": publish ``/cmd_vel`` and fuse ``[ros2] pose_topic`` in domain
     #: ``[ros2] operator_domain_id``.
     interface: str = "native"
+    record: RecordConfig = dataclasses.field(default_factory=RecordConfig)
 
     def validate(self) -> None:
         if self.interface not in INTERFACES:
@@ -1052,6 +1066,7 @@ __all__ = [
     "PersonConfig",
     "PlantConfig",
     "RasterConfig",
+    "RecordConfig",
     "RemoteConfig",
     "RobotConfig",
     "RoomConfig",
