@@ -28,6 +28,7 @@ import zenoh
 
 from remote_site.camera import CameraWorker
 from remote_site.loop import Outbox, RemoteLoop, make_sim
+from remote_site.ros2 import RosRobot
 from remote_site.safety import CommandGate
 from tp_common.cli import StopFlag
 from tp_common.config import RunConfig
@@ -59,9 +60,10 @@ CAMERA_SYNC_WAIT_S = 2.0
 
 
 def _subscribe(
-    session: zenoh.Session, keys: Keys, gate: CommandGate, bad: BadMessages
+    session: zenoh.Session, keys: Keys, gate: CommandGate, bad: BadMessages, *, cmd_vel: bool
 ) -> list[zenoh.Subscriber[None]]:
-    """Commands and e-stops, decoded and offered to the gate as they arrive."""
+    """E-stops and (``cmd_vel``: on the native key) commands, decoded and offered to the
+    gate as they arrive."""
 
     def on_cmd(sample: zenoh.Sample) -> None:
         try:
@@ -79,10 +81,10 @@ def _subscribe(
             return
         gate.estop(req, time.time_ns())
 
-    return [
-        session.declare_subscriber(keys.inp(REMOTE, "cmd_vel"), on_cmd),
-        session.declare_subscriber(keys.inp(REMOTE, "estop"), on_estop),
-    ]
+    subs = [session.declare_subscriber(keys.inp(REMOTE, "estop"), on_estop)]
+    if cmd_vel:
+        subs.append(session.declare_subscriber(keys.inp(REMOTE, "cmd_vel"), on_cmd))
+    return subs
 
 
 class Sender:
@@ -98,6 +100,8 @@ class Sender:
     camera : the camera's renderer, ``None`` if it is off.
     camera_wait_s : how long to wait for the frame still being rendered when the
         next one is due (s; simulated time only, else 0).
+    ros : the robot's ROS 2 node (``[remote] interface = "ros2"``): poses, truth and
+        odometry go out as its ROS 2 messages instead of on the native keys.
     """
 
     def __init__(
@@ -106,10 +110,15 @@ class Sender:
         keys: Keys,
         camera: CameraWorker | None,
         camera_wait_s: float,
+        ros: RosRobot | None = None,
     ) -> None:
-        self._pose = session.declare_publisher(keys.out(REMOTE, "pose"))
-        self._truth = session.declare_publisher(keys.truth)
-        self._odom = session.declare_publisher(keys.out(REMOTE, "odom"))
+        if ros is None:
+            self._pose = session.declare_publisher(keys.out(REMOTE, "pose"))
+            self._truth = session.declare_publisher(keys.truth)
+            self._odom = session.declare_publisher(keys.out(REMOTE, "odom"))
+            self._send_poses, self._send_odom = self._native_poses, self._native_odom
+        else:
+            self._send_poses, self._send_odom = ros.send_poses, ros.send_odom
         self._collisions = session.declare_publisher(keys.out(REMOTE, "collisions"))
         self._stats = session.declare_publisher(keys.out(REMOTE, "stats"))
         self._camera = camera
@@ -120,12 +129,9 @@ class Sender:
         """Send one step's messages, adding the time of each section to ``totals_ns``."""
         clock = self._clock
         t0 = clock()
-        if out.truth_batch:
-            self._truth.put(encode_truth(out.truth_batch))
-        self._pose.put(encode_pose(out.pose))
+        self._send_poses(out)
         t1 = clock()
-        if out.odom is not None:
-            self._odom.put(encode_odom(out.odom))
+        self._send_odom(out)
         t2 = clock()
         for event in out.collisions:
             self._collisions.put(encode_collision(event))
@@ -144,6 +150,15 @@ class Sender:
         totals_ns["world"] += t3 - t2
         totals_ns["camera"] += t4 - t3
         totals_ns["stats"] += t5 - t4
+
+    def _native_poses(self, out: Outbox) -> None:
+        if out.truth_batch:
+            self._truth.put(encode_truth(out.truth_batch))
+        self._pose.put(encode_pose(out.pose))
+
+    def _native_odom(self, out: Outbox) -> None:
+        if out.odom is not None:
+            self._odom.put(encode_odom(out.odom))
 
 
 def _run(
@@ -182,8 +197,13 @@ def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int
         stack.callback(sim.close)
         session = open_session(cfg.zenoh, "remote")
         stack.callback(session.close)
-        sender = Sender(session, keys, camera, CAMERA_SYNC_WAIT_S if sim_time else 0.0)
-        subs = _subscribe(session, keys, gate, bad)
+        # ROS 2: an adapter at this edge; the loop and the gate are the same.
+        ros = RosRobot(session, cfg, gate, bad) if rc.interface == "ros2" else None
+        if ros is not None:
+            stack.callback(ros.close)
+            log.info("ROS 2 node %s in domain %d", ros.node.info.name, cfg.ros2.domain_id)
+        sender = Sender(session, keys, camera, CAMERA_SYNC_WAIT_S if sim_time else 0.0, ros)
+        subs = _subscribe(session, keys, gate, bad, cmd_vel=ros is None)
         if camera is not None and not camera.wait_started(CAMERA_START_TIMEOUT_S):
             log.warning("camera: the renderer is not up; frames are skipped until it is")
         # Alive means obeying commands: the token appears as the loop starts.
