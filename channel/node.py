@@ -247,36 +247,50 @@ class Link:
         """Replace the direction's models."""
         self.impairer.reconfigure(cfg)
 
-    def _publisher(self, topic: str) -> zenoh.Publisher:
-        pub = self._publishers.get(topic)
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._publishers.get(key)
         if pub is None:
             with self._pub_lock:  # two receiving threads may meet a new topic at once
-                pub = self._publishers.get(topic)
+                pub = self._publishers.get(key)
                 if pub is None:
                     pub = self._session.declare_publisher(
-                        self._dst_prefix + topic, congestion_control=zenoh.CongestionControl.BLOCK
+                        key, congestion_control=zenoh.CongestionControl.BLOCK
                     )
-                    self._publishers[topic] = pub
+                    self._publishers[key] = pub
         return pub
 
-    def forward(self, now_s: float, topic: str, payload: bytes) -> None:
+    def forward(
+        self,
+        now_s: float,
+        topic: str,
+        payload: bytes,
+        attachment: bytes | None = None,
+        dst_key: str = "",
+    ) -> None:
         """Impair one message received at monotonic ``now_s`` on ``<src>/out/<topic>``
-        and publish its copies on ``<dst>/in/<topic>`` when they are due."""
+        and publish its copies on ``<dst>/in/<topic>`` when they are due.
+
+        ``dst_key`` publishes them on another key (a ROS 2 topic in the operator's domain,
+        :mod:`channel.ros2`), ``attachment`` going with them unchanged.
+        """
         priority = TOPIC_PRIORITY.get(topic.split("/")[0], DEFAULT_PRIORITY)
         targets = self.impairer.admit(now_s, topic, len(payload), priority)
         if not targets:
             return
-        pub = self._publisher(topic)
+        pub = self._publisher(dst_key or self._dst_prefix + topic)
         release = self.stats.release
         for target in targets:
             if self._scheduler.due_now(target):
                 # No delay left and nothing due before it: forward from this thread
                 # (a hand-off to the release thread would add ~100 µs).
-                pub.put(payload)
+                pub.put(payload, attachment=attachment)
                 release.record(time.monotonic() - target)
                 continue
             self._scheduler.schedule(
-                target, lambda: pub.put(payload), priority=priority, stats=release
+                target,
+                lambda: pub.put(payload, attachment=attachment),
+                priority=priority,
+                stats=release,
             )
 
     def close(self) -> None:
@@ -561,6 +575,13 @@ class Channel:
                 log.info("serving robot %s", rc.keys.root)
             return rc
 
+    def robot(self, robot_id: str) -> RobotChannel:
+        """The channel of ``robot_id`` (made now if it is new)."""
+        rc = self._add(robot_id)
+        if rc is None:
+            raise RuntimeError(f"cannot serve robot {robot_id}: {MAX_ROBOTS} served already")
+        return rc
+
     @staticmethod
     def _one_robot_handler(link: Link, prefix_len: int) -> Callable[[zenoh.Sample], None]:
         def on_sample(sample: zenoh.Sample) -> None:
@@ -658,8 +679,20 @@ def run_channel(cfg: RunConfig, stop: StopFlag, robots: Sequence[str] | None = (
     # would be late by. Asking for it back every 0.5 ms keeps releases on time
     # under load (the cost: more frequent switches, a few % of a core).
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    if cfg.channel.interface == "ros2" and cfg.ros2.domain_id == cfg.ros2.operator_domain_id:
+        raise ConfigError(
+            "ros2.operator_domain_id",
+            cfg.ros2.operator_domain_id,
+            "must differ from [ros2] domain_id for the channel to forward between them",
+        )
     session = open_session(cfg.zenoh, "channel")
     channel = Channel(session, cfg, robots)
+    bridge = None
+    if cfg.channel.interface == "ros2":
+        from channel.ros2 import RosBridge  # here: the native channel loads no ROS types
+
+        robot = channel.robot(cfg.zenoh.robot_id)
+        bridge = RosBridge(session, cfg, robot.links["downlink"], robot.links["uplink"])
     where = (
         f"{cfg.zenoh.namespace}/{ANY_ROBOT}"
         if robots is None
@@ -670,6 +703,8 @@ def run_channel(cfg: RunConfig, stop: StopFlag, robots: Sequence[str] | None = (
         while not stop.wait(1.0):
             channel.publish_stats()
     finally:
+        if bridge is not None:
+            bridge.close()
         channel.close()
         single = robots is not None and len(robots) == 1
         for line in channel.report(single):
