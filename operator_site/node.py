@@ -51,6 +51,8 @@ import zenoh
 
 from operator_site.display import Display
 from operator_site.loop import SAMPLES_KEPT, Arrival, OperatorLoop, TickInput, TickOutput
+from operator_site.mcap_record import FILE_NAME as MCAP_FILE_NAME
+from operator_site.mcap_record import Frames, McapRecord
 from operator_site.metrics import format_table
 from operator_site.report import evaluate, percentiles
 from operator_site.sources import CommandSource, EStopHold, WebSource, make_source
@@ -96,6 +98,8 @@ class RunResult:
     metrics_path: Path
     metrics: dict[str, dict[str, float]]
     summary: dict[str, object]
+    #: The run as ROS 2 messages (``[operator.record] mcap``), if written.
+    mcap_path: Path | None = None
 
 
 class Inbox:
@@ -231,6 +235,11 @@ def run_operator(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> int
             flush=True,
         )
     print(f"recording: {result.rrd_path}  (open it with: rerun {result.rrd_path})", flush=True)
+    if result.mcap_path is not None:
+        print(
+            f"ros 2 bag: {result.mcap_path}  (Foxglove, ros2 bag info, rerun mcap convert)",
+            flush=True,
+        )
     print(f"metrics:   {result.metrics_path}", flush=True)
     return 0
 
@@ -252,8 +261,11 @@ class _Station:
         command_rate_hz: float,
         console: ConsoleServer | None = None,
         web: WebSource | None = None,
+        record: McapRecord | None = None,
     ) -> None:
         self.run_dir = run_dir
+        #: ``run.mcap``'s writer: it is handed what arrived and what was sent.
+        self.record = record
         self.console = console
         #: The web source, whose changes are sent at once.
         self.web = web
@@ -290,6 +302,8 @@ class _Station:
         out = loop.advance(inputs, now_ns)
         done = time.time_ns()
         self.latencies_ns.extend(done - a.arrived_ns for a in arrived)
+        if self.record is not None:
+            self._record(loop, inputs, out, done)
         if out.commands:
             self.send(out.commands)
             if not out.prompt:  # the loop's period is the command clock's
@@ -304,10 +318,27 @@ class _Station:
         self._last_wake_ns = now_ns
         return out
 
+    def _record(self, loop: OperatorLoop, inputs: TickInput, out: TickOutput, now_ns: int) -> None:
+        """Hand ``run.mcap`` what arrived in this wake-up and, with a display frame, each
+        estimator's pose for the newest tick (what the frame draws)."""
+        record = self.record
+        assert record is not None
+        record.truth(inputs.truth)
+        for a in inputs.poses:
+            record.pose(a.pose, a.arrived_ns)
+        if inputs.frame is not None:
+            record.camera(inputs.frame, now_ns)
+        if out.frame is not None:
+            stamp_ns = loop.due_ns(max(0, loop.ticks - 1))
+            for name, est in loop.estimators.items():
+                record.estimate(name, stamp_ns, now_ns, est.x, est.P)
+
     def send(self, commands: Sequence[CmdVel]) -> None:
-        """Publish ``commands``."""
+        """Publish ``commands`` (and record them)."""
         for c in commands:
             self._cmd_pub.put(encode_cmd_vel(c))
+            if self.record is not None:
+                self.record.command(c)
 
     def draw(self, out: TickOutput) -> None:
         """Log what a wake-up draws: at most one image, and one piece of a frame
@@ -395,6 +426,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
     source: CommandSource | None = None
     views: Views | None = None
     console: ConsoleServer | None = None
+    record: McapRecord | None = None
     sender = _sender()
     try:
         if op.console:
@@ -431,6 +463,15 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             views = Views(cfg)
         run_dir = _new_run_dir(Path(op.out_dir))
         display = Display(run_dir / "operator.rrd", cfg.robot, cfg.remote.room, viewer)
+        if op.record.mcap:
+            ros2 = cfg.ros2
+            record = McapRecord(
+                run_dir / MCAP_FILE_NAME,
+                loop.track_names,
+                Frames(ros2.world_frame, ros2.base_frame, ros2.camera_frame),
+                pose_period_s=1.0 / op.display_rate_hz,
+                flush_period_s=op.record.mcap_flush_period_s,
+            )
         if display.viewer_url:
             print(f"tp-operator: web viewer at {display.viewer_url}", flush=True)
             if console is not None:
@@ -439,7 +480,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             log.warning("views: the renderer is not up; no predicted view until it is")
         station = _Station(
             run_dir, inbox, presence, cmd_pub, display, views, bad, 1.0 / op.command_dt_s, console,
-            web,
+            web, record,
         )  # fmt: skip
         # Poses that arrived while the run was set up are older than its start:
         # counted as received, not fused.
@@ -466,6 +507,8 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             log.info("stopped by %s after %d ticks", stop.signal_name or "request", loop.ticks)
         return _finish(loop, station)
     finally:
+        if record is not None:  # a run ended by an exception still finishes its file
+            record.close()
         if console is not None:
             console.close()
         if source is not None:
@@ -551,6 +594,12 @@ def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
     }
     if station.console is not None:
         summary["console"] = station.console.summary()
+    record = station.record
+    if record is not None:
+        summary["mcap"] = record.close()
     metrics_path = station.run_dir / "metrics.json"
     _write_atomic(metrics_path, jsonio.dumps(summary, indent=2))
-    return RunResult(station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary)
+    return RunResult(
+        station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary,
+        record.path if record is not None else None,
+    )  # fmt: skip
