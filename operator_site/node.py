@@ -45,7 +45,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -124,6 +124,10 @@ class Inbox:
         except WireError as exc:
             self._bad.drop("pose", exc.reason)
             return
+        self.add_pose(pose, arrived)
+
+    def add_pose(self, pose: Pose, arrived: int) -> None:
+        """Keep a decoded pose that arrived at ``arrived`` (wall clock, ns)."""
         with self._lock:
             self.poses.append(Arrival(pose, arrived))
             self.received["pose"] += 1
@@ -138,6 +142,10 @@ class Inbox:
         except WireError as exc:
             self._bad.drop("truth", exc.reason)
             return
+        self.add_truth(batch)
+
+    def add_truth(self, batch: Sequence[Pose]) -> None:
+        """Keep decoded truth poses."""
         with self._lock:
             self.truth.extend(batch)
             self.received["truth"] += len(batch)
@@ -149,6 +157,10 @@ class Inbox:
         except WireError as exc:
             self._bad.drop("camera", exc.reason)
             return
+        self.add_frame(frame)
+
+    def add_frame(self, frame: CameraFrame) -> None:
+        """Keep a decoded camera frame if it is the newest."""
         with self._lock:
             self.received["camera"] += 1
             if self.frame is None or frame.stamp_ns > self.frame.stamp_ns:
@@ -254,7 +266,7 @@ class _Station:
         run_dir: Path,
         inbox: Inbox,
         presence: RobotPresence,
-        cmd_pub: zenoh.Publisher,
+        put_cmd: Callable[[CmdVel], None],
         display: Display,
         views: Views | None,
         bad: BadMessages,
@@ -274,7 +286,7 @@ class _Station:
         self.display = display
         self.views = views
         self.bad = bad
-        self._cmd_pub = cmd_pub
+        self._put_cmd = put_cmd
         self.latencies_ns: deque[int] = deque(maxlen=SAMPLES_KEPT)
         #: The commands' period: the loop's own.
         self.timing = RateLoop(command_rate_hz)
@@ -336,7 +348,7 @@ class _Station:
     def send(self, commands: Sequence[CmdVel]) -> None:
         """Publish ``commands`` (and record them)."""
         for c in commands:
-            self._cmd_pub.put(encode_cmd_vel(c))
+            self._put_cmd(c)
             if self.record is not None:
                 self.record.command(c)
 
@@ -431,24 +443,11 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
     try:
         if op.console:
             console = _start_console(cfg, session, keys, sender, bad)
-        subs = [
-            session.declare_subscriber(keys.inp(OPERATOR, "pose"), inbox.on_pose),
-            session.declare_subscriber(keys.truth, inbox.on_truth),
-            session.declare_subscriber(keys.inp(OPERATOR, "camera"), inbox.on_camera),
-            session.liveliness().declare_subscriber(
-                keys.remote_alive, presence.on_token, history=True
-            ),
-        ]
-        cmd_pub = session.declare_publisher(
-            keys.out(OPERATOR, "cmd_vel"),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            priority=zenoh.Priority.REAL_TIME,
-            express=True,
-        )
+        put_cmd, pose_key, subs, close_wire = _wire(cfg, session, keys, inbox, presence, bad)
         if console is not None:
             stats = _robot_stats(console, bad)
             subs.append(session.declare_subscriber(keys.inp(OPERATOR, "stats"), stats))
-        first = _first_pose(inbox, stop, keys.inp(OPERATOR, "pose"), op.wait_for_robot_s)
+        first = _first_pose(inbox, stop, pose_key, op.wait_for_robot_s)
         if first is None:
             return None
         source = make_source(op, cfg.robot, op.command_dt_s)
@@ -479,7 +478,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         if views is not None and not views.wait_started(VIEWS_START_TIMEOUT_S):
             log.warning("views: the renderer is not up; no predicted view until it is")
         station = _Station(
-            run_dir, inbox, presence, cmd_pub, display, views, bad, 1.0 / op.command_dt_s, console,
+            run_dir, inbox, presence, put_cmd, display, views, bad, 1.0 / op.command_dt_s, console,
             web, record,
         )  # fmt: skip
         # Poses that arrived while the run was set up are older than its start:
@@ -498,6 +497,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         station.send(loop.halt(time.time_ns()))
         for sub in subs:
             sub.undeclare()
+        close_wire()
         display.close(loop.ticks * loop.dt_s)
         log.info(
             "loop: commands %s; %d wake-ups; %d ticks caught up, %d commands skipped",
@@ -516,6 +516,41 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         if views is not None:
             views.close()
         session.close()
+
+
+def _wire(
+    cfg: RunConfig,
+    session: zenoh.Session,
+    keys: Keys,
+    inbox: Inbox,
+    presence: RobotPresence,
+    bad: BadMessages,
+) -> tuple[Callable[[CmdVel], None], str, list[Any], Callable[[], None]]:
+    """Where commands go and poses, truth and frames come from: the native keys, or
+    (``[operator] interface = "ros2"``) the ROS 2 node's topics. What sends a command,
+    the key the poses arrive on (for the log), the subscribers, and what closes the rest."""
+    if cfg.operator.interface == "ros2":
+        from operator_site.ros2 import RosOperator  # ROS types load only when used
+
+        ros = RosOperator(session, cfg, inbox, presence, bad)
+        return ros.put_cmd, ros.pose_key, [], ros.close
+    subs: list[Any] = [
+        session.declare_subscriber(keys.inp(OPERATOR, "pose"), inbox.on_pose),
+        session.declare_subscriber(keys.truth, inbox.on_truth),
+        session.declare_subscriber(keys.inp(OPERATOR, "camera"), inbox.on_camera),
+        session.liveliness().declare_subscriber(keys.remote_alive, presence.on_token, history=True),
+    ]
+    cmd_pub = session.declare_publisher(
+        keys.out(OPERATOR, "cmd_vel"),
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+    )
+
+    def put_cmd(c: CmdVel) -> None:
+        cmd_pub.put(encode_cmd_vel(c))
+
+    return put_cmd, keys.inp(OPERATOR, "pose"), subs, cmd_pub.undeclare
 
 
 def _first_pose(inbox: Inbox, stop: StopFlag, key: str, wait_s: float) -> Arrival | None:
