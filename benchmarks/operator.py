@@ -21,7 +21,11 @@ subscriber callback) to the estimate that includes it (p50, p99, from the
 operator's own metrics.json). Targets (2-core machine): at most 40 % of one
 core for the operator process, p99 at most 2 ms.
 
-    python benchmarks/operator.py [--duration-s 20]
+With ``--mcap``, instead: the target's case with ``run.mcap`` off and on
+(``[operator.record] mcap``), twice each, alternated, so that its cost is
+measured under the same load.
+
+    python benchmarks/operator.py [--duration-s 20] [--mcap]
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import signal
 import subprocess
 import sys
@@ -142,7 +147,7 @@ RUNS = {
 }
 
 
-def _config(tmp: Path, endpoint: str, run: str, duration_s: float) -> Path:
+def _config(tmp: Path, endpoint: str, run: str, duration_s: float, mcap: bool = True) -> Path:
     legs = max(1, math.ceil(duration_s / 10.0) + 1)
     names, views = RUNS[run]
     text = f"""
@@ -160,6 +165,8 @@ view_rate_hz = {10.0 if views else 0.0}
 view_error_rate_hz = {2.0 if views else 0.0}
 [operator.raster]
 legs = {legs}
+[operator.record]
+mcap = {json.dumps(mcap)}
 [estimator]
 run = {json.dumps(names)}
 horizon_steps = 150
@@ -177,10 +184,10 @@ def _listen(endpoint: str) -> zenoh.Session:
     return zenoh.open(conf)
 
 
-def run_once(tmp: Path, run: str, duration_s: float) -> dict[str, float]:
+def run_once(tmp: Path, run: str, duration_s: float, mcap: bool = True) -> dict[str, float]:
     """One operator run against the fake robot; its CPU share and latency."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = _config(tmp, endpoint, run, duration_s)
+    cfg = _config(tmp, endpoint, run, duration_s, mcap)
     session = _listen(endpoint)
     robot = FakeRobot(session, Keys("tp", "robot1"))
     proc = subprocess.Popen(
@@ -209,6 +216,7 @@ def run_once(tmp: Path, run: str, duration_s: float) -> dict[str, float]:
         raise SystemExit(f"tp-operator exited with {proc.returncode}:\n{err}")
     run_dir = next((tmp / ("runs-" + run)).iterdir())
     metrics = json.loads((run_dir / "metrics.json").read_text())
+    shutil.rmtree(tmp / ("runs-" + run))  # the next run of the same case starts afresh
     lat = metrics["pose_to_estimate_latency_ms"]
     children = sum(cpu1[p] - cpu0[p] for p in pids[1:])
     return {
@@ -220,13 +228,43 @@ def run_once(tmp: Path, run: str, duration_s: float) -> dict[str, float]:
         "ticks_caught_up": metrics["loop"]["ticks_caught_up"],
         "period_error_p99_ms": metrics["loop"]["period_error_p99_ms"],
         "asekf_rmse_mm": metrics["metrics"].get("asekf", {}).get("rmse_mm", math.nan),
+        "mcap_messages": sum(metrics.get("mcap", {}).get("messages", {}).values()),
+        "mcap_dropped": metrics.get("mcap", {}).get("dropped_queue_full", 0),
     }
+
+
+def compare_mcap(duration_s: float) -> int:
+    """The target's case with run.mcap off and on, alternated twice."""
+    rows: list[tuple[bool, dict[str, float]]] = []
+    with tempfile.TemporaryDirectory() as d:
+        for mcap in (False, True, False, True):
+            rows.append((mcap, run_once(Path(d), "asekf", duration_s, mcap)))
+    for mcap, r in rows:
+        print(
+            f"run.mcap {'on ' if mcap else 'off'}: CPU main {r['cpu_main_pct']:.1f} % of one core; "
+            f"pose->estimate latency p50 {r['latency_p50_ms']:.3f} ms, p99 {r['latency_p99_ms']:.3f} ms; "
+            f"period error p99 {r['period_error_p99_ms']:.2f} ms; ticks caught up {r['ticks_caught_up']}; "
+            f"{r['mcap_messages']} messages recorded, {r['mcap_dropped']} dropped"
+        )
+    on = [r["cpu_main_pct"] for mcap, r in rows if mcap]
+    off = [r["cpu_main_pct"] for mcap, r in rows if not mcap]
+    print(
+        f"run.mcap costs {sum(on) / len(on) - sum(off) / len(off):+.1f} % of one core "
+        f"(mean of {len(on)} runs each, AS-EKF N=150 with the display and the views)"
+    )
+    out = Path(__file__).parent / "results" / "operator_mcap.json"
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps([{"mcap": mcap, **r} for mcap, r in rows], indent=2))
+    return 0
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration-s", type=float, default=20.0)
+    parser.add_argument("--mcap", action="store_true", help="run.mcap's cost: off and on")
     args = parser.parse_args()
+    if args.mcap:
+        return compare_mcap(args.duration_s)
     with tempfile.TemporaryDirectory() as d:
         results = {run: run_once(Path(d), run, args.duration_s) for run in RUNS}
     base = results["baseline"]

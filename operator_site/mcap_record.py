@@ -28,8 +28,9 @@ Decisions made here:
   than the last one kept, reordered by the link, is skipped). The estimates are written
   with each display frame. Commands (50 Hz) and camera frames (10 Hz) are all kept: each
   command is a decision, and each frame is already at its own rate.
-* Cost. The loop's thread only appends to a queue (a fraction of a microsecond); a writer
-  thread builds, encodes and writes the messages, waking every ``DRAIN_PERIOD_S``. The
+* Cost. The loop's thread only appends to a queue (a few microseconds a wake-up); a writer
+  thread builds, encodes and writes the messages, waking every ``DRAIN_PERIOD_S`` and
+  handing the GIL back after each message (benchmarks/mcap_record.py). The
   queue is bounded: if the disk stalls so long that it fills, messages are dropped and
   counted rather than the loop blocked or the memory grown.
 * Interruptions. The writer closes a chunk and flushes the file every ``flush_period_s``
@@ -268,6 +269,9 @@ class McapRecord:
             seq = stats.written[topic]
             writer.add_message(self._channels[topic], log_ns, data, stamp_ns, seq)
             stats.written[topic] = seq + 1
+            # Hand the GIL back after each message: the loop's thread would otherwise wait
+            # up to the interpreter's switch interval (5 ms) while a batch is written.
+            time.sleep(0)
 
     def _run(self) -> None:
         next_flush = time.monotonic() + self._flush_period_s
