@@ -65,7 +65,7 @@ import numpy as np
 
 from estimator.base import Estimator
 from operator_site.estimators import make_estimators
-from operator_site.roundtrip import CommandTimeline
+from operator_site.roundtrip import MEDIAN_EVERY, CommandTimeline
 from operator_site.sources import CommandSource
 from tp_common.bounded import LruDict
 from tp_common.config import RunConfig
@@ -338,6 +338,10 @@ class OperatorLoop:
         #: The estimate a closed-loop source steers on and whose NIS is plotted.
         self.ctl = self.asekf if self.asekf is not None else next(iter(self.estimators.values()))
         self.timeline = CommandTimeline(cfg.robot, self.dt_s, cfg.channel.uplink.delay.build())
+        # A ROS 2 robot echoes no cmd_seq: the uplink delay may be taken as the downlink's.
+        self._uplink_from_downlink = op.interface == "ros2" and cfg.ros2.uplink_delay == "downlink"
+        self._next_assume = MEDIAN_EVERY
+        self._fused_n = 0
         people = cfg.remote.room.people
         self.people = [ScriptedPath(p.path_m, p.speed_mps, loop=p.loop) for p in people]
         self.link = LinkState(op.rate_hz, first_pose)
@@ -570,6 +574,10 @@ class OperatorLoop:
             if up is not None:
                 link.uplink_s.append(up)
             link.remember(p)
+        self._fused_n += len(arrivals)
+        if self._uplink_from_downlink and self._fused_n >= self._next_assume:
+            self._next_assume = self._fused_n + MEDIAN_EVERY
+            self.timeline.assume(float(np.median(link.downlink_s)))
 
     def _identity(self, p: Pose) -> int:
         """A pose's identity for the estimators' duplicate check: its session's

@@ -10,12 +10,14 @@ native mode's. Decisions made here:
   ``tp_remote`` publishes), PoseWithCovarianceStamped (AMCL) or Odometry. ``header.stamp`` is
   the measurement time; its lag is the operator's clock minus it, so the hosts' clocks must be
   synchronised (docs/ros2.md). A message without a stamp (0) cannot be fused and is dropped.
-* A message's covariance, when it is filled, goes with the pose (the estimators weigh it);
-  an all-zero one (PoseStamped has none) leaves the configured measurement noise.
+* A message's covariance, when it is filled, is kept on the pose (the native ``cov``); the
+  estimators weigh every pose with ``[estimator] r_xy_m2`` and ``r_yaw_rad2`` as in the native
+  mode, so set those to the pose source's noise (AMCL's is far above motion capture's).
 * A pose's ``seq`` and ``sender`` are its attachment's sequence number and gid: the loop counts
   losses and tells a restarted robot (a new gid) by them as it does by the native fields.
 * ROS 2 poses echo no ``cmd_seq``: the round-trip compensation then uses the configured uplink
-  delay (``[channel.uplink.delay]``'s median, :class:`~operator_site.roundtrip.CommandTimeline`).
+  delay (``[channel.uplink.delay]``'s median) or, with ``[ros2] uplink_delay = "downlink"``,
+  the measured downlink delay's (:meth:`~operator_site.roundtrip.CommandTimeline.assume`).
 * The ground truth (``[ros2] truth_topic``, for scoring only) is read in the robot's domain,
   undelayed, as the native truth never passes through the channel.
 * The robot is present while a subscription of ``/cmd_vel`` of the right type is in the graph

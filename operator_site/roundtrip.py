@@ -13,7 +13,9 @@ Decisions made here:
 
 * The uplink delay used is the median of the recent realised delays (a window of
   :data:`DELAY_WINDOW` echoes) once :data:`MIN_ECHOES` have been seen, and the
-  median of the configured ``[channel.uplink.delay]`` model before that. The
+  median of the configured ``[channel.uplink.delay]`` model before that, or a
+  measured delay the caller gives (:meth:`CommandTimeline.assume`: a ROS 2 robot's
+  poses echo nothing, ``[ros2] uplink_delay = "downlink"``). The
   median of the echoed delays is also right for a reordering link: only
   commands that were applied are echoed, and those are the ones that matter.
 * The estimators are driven, tick by tick, by the command the robot is
@@ -26,6 +28,7 @@ Decisions made here:
 from __future__ import annotations
 
 import copy
+import math
 from collections import deque
 
 import numpy as np
@@ -117,6 +120,16 @@ class CommandTimeline:
         if len(self._delays) >= MIN_ECHOES and self.echoes % MEDIAN_EVERY == 0:
             self._delay_ticks = round(float(np.median(self._delays)) / self._dt)
         return d
+
+    def assume(self, delay_s: float) -> None:
+        """Use ``delay_s`` (s) as the uplink delay while too few echoes have been heard.
+
+        A robot whose poses echo no ``cmd_seq`` (a ROS 2 robot) never tells the uplink delay;
+        a measured one (the downlink's, on a link taken as symmetric) is then a better guess
+        than the configured model. Echoes, once :data:`MIN_ECHOES` are heard, take over.
+        """
+        if len(self._delays) < MIN_ECHOES and math.isfinite(delay_s):
+            self._delay_ticks = max(0, round(delay_s / self._dt))
 
     def _target(self, tick: int) -> tuple[float, float]:
         """The command the robot aims at in ``tick``: the one sent a delay earlier

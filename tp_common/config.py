@@ -704,6 +704,8 @@ ROS2_POSE_TYPES = (
     "geometry_msgs/msg/PoseWithCovarianceStamped",
     "nav_msgs/msg/Odometry",
 )
+#: Where the operator takes the uplink delay from in ROS 2 mode.
+UPLINK_DELAY_SOURCES = ("configured", "downlink")
 #: ``ROS_DOMAIN_ID``'s range.
 MAX_ROS2_DOMAIN_ID = 232
 
@@ -736,6 +738,10 @@ class Ros2Config:
     type_hashes: bool = True
     #: true for Jazzy < 0.2.4 and Humble < 0.1.2: the old keyed attachment.
     legacy_attachment: bool = False
+    #: The uplink delay the operator's round-trip compensation uses, ROS 2 poses echoing no
+    #: ``cmd_seq``: "configured" (``[channel.uplink.delay]``'s median) or "downlink" (the
+    #: measured downlink delay's median, the link taken as symmetric).
+    uplink_delay: str = "configured"
 
     def validate(self) -> None:
         for name in ("domain_id", "operator_domain_id"):
@@ -755,6 +761,8 @@ class Ros2Config:
             raise _FieldError("cmd_vel_type", f"must be one of {', '.join(ROS2_TWIST_TYPES)}")
         if self.pose_type not in ROS2_POSE_TYPES:
             raise _FieldError("pose_type", f"must be one of {', '.join(ROS2_POSE_TYPES)}")
+        if self.uplink_delay not in UPLINK_DELAY_SOURCES:
+            raise _FieldError("uplink_delay", f"must be one of {', '.join(UPLINK_DELAY_SOURCES)}")
         for name in ("world_frame", "odom_frame", "base_frame", "camera_frame"):
             if not getattr(self, name):
                 raise _FieldError(name, "must not be empty")

@@ -134,3 +134,21 @@ def test_keyboard_source_keys_of_teleop_twist_keyboard() -> None:
     finally:
         term.close()
         os.close(master)
+
+
+def test_timeline_takes_a_measured_delay_until_echoes_come() -> None:
+    """A ROS 2 robot echoes no cmd_seq: a measured delay replaces the configured one, and
+    echoes, once enough are heard, take over again."""
+    cfg = load_config(None)
+    tl = CommandTimeline(cfg.robot, DT, ConstantDelay(0.0))
+    tl.assume(0.1)
+    assert tl.delay_ticks == 50
+    tl.assume(float("nan"))  # nothing measured yet: no change
+    assert tl.delay_ticks == 50
+    t_ns = 1_000_000_000
+    for seq in range(MIN_ECHOES + MEDIAN_EVERY):
+        tl.sent(seq, seq, t_ns + seq * 2_000_000, (0.1, 0.0))
+        tl.echo(seq, t_ns + seq * 2_000_000 + 80_000_000)
+    assert tl.delay_ticks == 40
+    tl.assume(0.1)
+    assert tl.delay_ticks == 40

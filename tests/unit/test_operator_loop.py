@@ -527,3 +527,51 @@ def test_views_are_asked_for_at_the_view_rate_with_the_view_error_views_at_its_r
     plain = asked[300]  # no view error: the view from the estimate now
     np.testing.assert_array_equal(plain.asekf, h.loop.recorder.tracks["asekf"][300])
     assert [o.view_request for o in Harness(_config(view_rate_hz=0.0)).run(300)] == [None] * 300
+
+
+class RosRobot(LateRobot):
+    """A ROS 2 robot: its poses echo no ``cmd_seq``."""
+
+    def step(self, now_ns: int) -> Pose:
+        truth = super().step(now_ns)
+        if self._downlink:
+            a = self._downlink[-1]
+            self._downlink[-1] = Arrival(dataclasses.replace(a.pose, cmd_seq=-1), a.arrived_ns)
+        return truth
+
+
+def _ros_run(source: str) -> tuple[Harness, float]:
+    """A raster run against a ROS 2 robot (no echoes) whose uplink is 0.1 s though
+    configured as 0; the loop and the AS-EKF's RMSE (mm)."""
+    cfg = parse_config(
+        {
+            "channel": {
+                "uplink": {"delay": {"model": "constant", "mean_s": 0.0}},
+                "downlink": {"delay": {"model": "constant", "mean_s": DELAY_S}},
+            },
+            "operator": {
+                "interface": "ros2",
+                "settle_s": 0.2,
+                "raster": {"legs": 2, "leg_m": 0.6, "step_m": 0.3},
+            },
+            "ros2": {"uplink_delay": source},
+        }
+    )
+    h = Harness(cfg)
+    h.robot = RosRobot(cfg)
+    h.loop = OperatorLoop(cfg, h.loop.source, h.robot.first, SENDER, start_ns=T0_NS)
+    h.run_to_end()
+    assert h.loop.timeline.echoes == 0
+    return h, float(evaluate(h.loop).metrics["asekf"]["rmse_mm"])
+
+
+def test_without_echoes_the_uplink_delay_is_the_configured_or_the_measured_one() -> None:
+    """With no cmd_seq echoes (a ROS 2 robot) the loop keeps the configured uplink delay
+    (0 here, the link's being 0.1 s), or, with ``[ros2] uplink_delay = "downlink"``, takes
+    the measured downlink delay's median, and then predicts far better."""
+    configured, rmse_configured = _ros_run("configured")
+    measured, rmse_measured = _ros_run("downlink")
+    assert configured.loop.timeline.delay_ticks == 0
+    assert measured.loop.timeline.delay_ticks == DELAY_TICKS
+    assert rmse_measured < 3.0
+    assert rmse_measured < 0.5 * rmse_configured, (rmse_measured, rmse_configured)
