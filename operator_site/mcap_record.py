@@ -4,7 +4,7 @@ Foxglove, ``ros2 bag`` (rosbag2's MCAP storage) and rerun (``rerun mcap convert`
 It follows MCAP's ``ros2`` profile: schemas are ROS 2 ``.msg`` text (encoding ``ros2msg``,
 from :mod:`tp_common.ros2.messages`), messages are little-endian CDR (``cdr``), and every
 channel carries the ``offered_qos_profiles`` rosbag2 replays with (and the type's RIHS01
-hash, as Jazzy's rosbag2 records it). Topics (frames from ``[ros2]``, docs/ros2.md):
+hash, as Jazzy's rosbag2 records it). Topics (frames from ``[ros2]``; docs/recording.md):
 
 ===========================  ===================================  ==========================
 topic                        type                                 what
@@ -199,9 +199,31 @@ class McapRecord:
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
 
+    @classmethod
+    def open(
+        cls,
+        path: Path,
+        estimators: Sequence[str],
+        frames: Frames,
+        *,
+        pose_period_s: float,
+        flush_period_s: float,
+    ) -> McapRecord | None:
+        """A recorder, or None (with one error logged) if the file cannot be created: a run
+        is not given up for its recording."""
+        try:
+            return cls(
+                path, estimators, frames, pose_period_s=pose_period_s, flush_period_s=flush_period_s
+            )
+        except OSError as exc:
+            log.error("run.mcap: not recorded (%s: %s); the run goes on", type(exc).__name__, exc)
+            return None
+
     # -- what the loop's thread calls: appends, nothing else ---------------------------
 
     def _put(self, item: tuple[Any, ...]) -> None:
+        if self._stats.failed:  # the recording stopped: nothing more is kept
+            return
         if len(self._queue) >= MAX_QUEUED:
             self._stats.dropped_queue_full += 1
             return

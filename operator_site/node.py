@@ -464,7 +464,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         display = Display(run_dir / "operator.rrd", cfg.robot, cfg.remote.room, viewer)
         if op.record.mcap:
             ros2 = cfg.ros2
-            record = McapRecord(
+            record = McapRecord.open(
                 run_dir / MCAP_FILE_NAME,
                 loop.track_names,
                 Frames(ros2.world_frame, ros2.base_frame, ros2.camera_frame),

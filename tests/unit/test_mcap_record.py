@@ -169,6 +169,15 @@ def test_an_earlier_file_is_never_overwritten(tmp_path: Path) -> None:
     assert path.read_bytes() == b"an earlier run"
 
 
+def test_a_file_that_cannot_be_created_is_not_a_failed_run(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    missing = tmp_path / "no such directory" / "run.mcap"
+    rec = McapRecord.open(missing, ["asekf"], FRAMES, pose_period_s=0.1, flush_period_s=1.0)
+    assert rec is None
+    assert "run.mcap: not recorded (FileNotFoundError" in caplog.text
+
+
 def test_a_full_queue_drops_and_counts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A disk that stalls never blocks the loop or grows the memory: past the bound the
     messages are dropped, counted, and said so in the summary."""
