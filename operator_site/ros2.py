@@ -44,6 +44,8 @@ if TYPE_CHECKING:
 #: The node's name.
 NODE_NAME = "tp_operator"
 CMD_VEL, CAMERA = "cmd_vel", "camera/image_raw"
+#: Largest camera image read (bytes): a real robot's 1080p rgb8 frame is 6.2 MB.
+MAX_IMAGE_BYTES = 16 << 20
 
 
 class RosOperator:
@@ -91,7 +93,9 @@ class RosOperator:
                 bad,
                 domain_id=ros.domain_id,
             )
-        self.node.subscription(CAMERA, messages.IMAGE, self._on_image, bad, rmw.SENSOR_QOS)
+        self.node.subscription(
+            CAMERA, messages.IMAGE, self._on_image, bad, rmw.SENSOR_QOS, max_bytes=MAX_IMAGE_BYTES
+        )
         topic = self.node.topic(CMD_VEL)
         robot_sub = (
             f"{rmw.ADMIN_SPACE}/{ros.operator_domain_id}/*/*/*/{rmw.SUBSCRIPTION}/*/*/*/"

@@ -8,7 +8,8 @@ it makes, the endpoint's token and its data key (:mod:`tp_common.ros2.rmw`). Pay
   source timestamp the wall clock when it is sent, as rmw_zenoh's publishers do.
 * A received sample without a valid attachment is dropped and counted (``no attachment``,
   ``bad attachment``), as rmw_zenoh's subscriptions drop it: a node of ours behaves as any
-  ROS 2 node would.
+  ROS 2 node would. So is one longer than its subscription takes (1 MiB, as the native
+  protocol's limit, unless the subscription says more), unread.
 * The gid of a publisher is derived from its token (:func:`~tp_common.ros2.rmw.gid_for`):
   unique in the graph, and new when the process restarts (a new session id), so receivers
   that order by (gid, seq) see a restart as a new sender.
@@ -26,7 +27,7 @@ import zenoh
 
 from tp_common.config import Ros2Config
 from tp_common.ros2 import messages, rmw
-from tp_common.wire import BadMessages
+from tp_common.wire import MAX_PAYLOAD_BYTES, BadMessages
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,9 +165,11 @@ class RosNode:
         qos: rmw.Qos = rmw.DEFAULT_QOS,
         *,
         domain_id: int | None = None,
+        max_bytes: int = MAX_PAYLOAD_BYTES,
     ) -> zenoh.Subscriber[None]:
         """Call ``on_sample`` for each message of ``msgtype`` on topic ``name`` that carries
-        a valid attachment (others are dropped and counted under the topic's name).
+        a valid attachment and is at most ``max_bytes`` long (others are dropped and counted
+        under the topic's name, the longer ones unread).
 
         ``domain_id`` reads another domain than the node's (the operator's ground truth, which
         never passes through the channel); no token is declared for such a subscription,
@@ -179,6 +182,9 @@ class RosNode:
         label = topic.lstrip("/")
 
         def callback(sample: zenoh.Sample) -> None:
+            if len(sample.payload) > max_bytes:
+                bad.drop(label, f"over {max_bytes} bytes")
+                return
             raw = sample.attachment
             if raw is None:
                 bad.drop(label, "no attachment")
