@@ -169,6 +169,13 @@ camera_rate_hz = 5.0
         time.sleep(0.6)  # the watchdog (0.25 s) brakes it once they stop
         x1 = client.truth_x()
         assert 0.1 < x1 - x0 < 0.3, x1 - x0
+        # The odometry saw it: 0.2 m/s forward from the encoders, in odom -> base_link.
+        with client.lock:
+            odom = [msg for msg, _ in client.msgs["odom"]]
+        v = max(o.twist.twist.linear.x for o in odom)  # type: ignore[attr-defined]
+        assert 0.18 < v < 0.22, v
+        assert (odom[-1].header.frame_id, odom[-1].child_frame_id) == ("odom", "base_link")  # type: ignore[attr-defined]
+        assert odom[-1].pose.pose.position.x - x0 > 0.1  # type: ignore[attr-defined]
         time.sleep(0.5)
         assert abs(client.truth_x() - x1) < 0.002  # stopped
 
