@@ -65,6 +65,21 @@ def test_constant_delay_needs_no_std() -> None:
         ({"estimator": {"velocity_noise": [1e-3]}}, "estimator.velocity_noise", (1e-3,)),
         ({"estimator": {"command_gains": [0.97, 0.0]}}, "estimator.command_gains", (0.97, 0.0)),
         ({"estimator": {"command_gains": ["x", 1.0]}}, "estimator.command_gains[0]", "x"),
+        ({"remote": {"interface": "ros"}}, "remote.interface", "ros"),
+        ({"channel": {"interface": "dds"}}, "channel.interface", "dds"),
+        ({"operator": {"interface": 2}}, "operator.interface", 2),
+        ({"ros2": {"domain_id": 233}}, "ros2.domain_id", 233),
+        ({"ros2": {"operator_domain_id": -1}}, "ros2.operator_domain_id", -1),
+        ({"ros2": {"namespace": "robot 1"}}, "ros2.namespace", "robot 1"),
+        ({"ros2": {"pose_topic": ""}}, "ros2.pose_topic", ""),
+        ({"ros2": {"truth_topic": "a//b"}}, "ros2.truth_topic", "a//b"),
+        ({"ros2": {"cmd_vel_type": "geometry_msgs/msg/Twist3"}}, "ros2.cmd_vel_type",
+         "geometry_msgs/msg/Twist3"),
+        ({"ros2": {"pose_type": "nav_msgs/msg/Path"}}, "ros2.pose_type", "nav_msgs/msg/Path"),
+        ({"ros2": {"uplink_delay": "ping"}}, "ros2.uplink_delay", "ping"),
+        ({"ros2": {"world_frame": ""}}, "ros2.world_frame", ""),
+        ({"ros2": {"type_hashes": "no"}}, "ros2.type_hashes", "no"),
+        ({"ros2": {"bogus": 1}}, "ros2.bogus", 1),
     ],
 )  # fmt: skip
 def test_bad_values_name_the_key_and_value(user: dict, key: str, value: object) -> None:
@@ -83,3 +98,11 @@ def test_a_model_that_is_not_a_name_or_numbers_that_overflow_are_config_errors()
     ):
         with pytest.raises(ConfigError, match=re.escape(key)):
             parse_config({"channel": {"downlink": {"delay": delay}}})
+
+
+def test_ros2_defaults_keep_the_native_protocol() -> None:
+    cfg = load_config()
+    assert (cfg.remote.interface, cfg.channel.interface, cfg.operator.interface) == ("native",) * 3
+    assert (cfg.ros2.domain_id, cfg.ros2.operator_domain_id, cfg.ros2.namespace) == (0, 1, "")
+    assert cfg.ros2.cmd_vel_type == "geometry_msgs/msg/Twist"
+    assert cfg.ros2.pose_type == "geometry_msgs/msg/PoseStamped"
