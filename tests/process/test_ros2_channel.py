@@ -13,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 import zenoh
 from conftest import start, write_config
 
@@ -30,9 +31,12 @@ def _client(endpoint: str) -> zenoh.Session:
     return zenoh.open(conf)
 
 
+@pytest.mark.parametrize("ns", ["", "robot1"])
 def test_the_channel_forwards_between_two_ros2_domains(
-    tmp_path: Path, endpoint: str, procs: list[subprocess.Popen[str]]
+    ns: str, tmp_path: Path, endpoint: str, procs: list[subprocess.Popen[str]]
 ) -> None:
+    pre = f"{ns}/" if ns else ""
+    pose, truth, cmd = pre + POSE, pre + TRUTH, pre + CMD
     cfg = write_config(
         tmp_path / "run.toml",
         f"""
@@ -46,6 +50,8 @@ mean_s = {DOWN_S}
 [channel.uplink.delay]
 model = "constant"
 mean_s = {UP_S}
+[ros2]
+namespace = "{ns}"
 """,
     )
     channel = start("channel", "--config", str(cfg))
@@ -69,9 +75,9 @@ mean_s = {UP_S}
             tokens.add(str(sample.key_expr))
 
     try:
-        s.declare_subscriber(f"1/{POSE}", on("1"))
-        s.declare_subscriber(f"1/{TRUTH}", on("truth"))
-        s.declare_subscriber(f"0/{CMD}", on("0"))
+        s.declare_subscriber(f"1/{pose}", on("1"))
+        s.declare_subscriber(f"1/{truth}", on("truth"))
+        s.declare_subscriber(f"0/{cmd}", on("0"))
         s.liveliness().declare_subscriber("@ros2_lv/1/**", on_token, history=True)
         robot_token = s.liveliness().declare_token(
             "@ros2_lv/0/abcd/0/1/MP/%/%/tp_remote/%pose/geometry_msgs::msg::dds_::PoseStamped_/"
@@ -83,13 +89,13 @@ mean_s = {UP_S}
             payload = b"\x00\x01\x00\x00" + struct.pack("<q", i)
             att = struct.pack("<qqB", i + 1, time.time_ns(), 16) + bytes(range(16))
             sent[payload] = time.monotonic()
-            s.put(f"0/{POSE}", payload, attachment=att)
-            s.put(f"0/{TRUTH}", payload, attachment=att)
-            s.put(f"1/{CMD}", payload, attachment=att)
+            s.put(f"0/{pose}", payload, attachment=att)
+            s.put(f"0/{truth}", payload, attachment=att)
+            s.put(f"1/{cmd}", payload, attachment=att)
             time.sleep(0.02)
         time.sleep(0.6)
         with lock:
-            down, up, truth = list(got["1"]), list(got["0"]), list(got["truth"])
+            down, up, truths = list(got["1"]), list(got["0"]), list(got["truth"])
             mirrored = set(tokens)
         assert len(down) == 20 and len(up) == 20, (len(down), len(up))
         for arrived, payload, att in down:
@@ -100,7 +106,7 @@ mean_s = {UP_S}
         for arrived, payload, att in up:
             assert UP_S - 0.005 <= arrived - sent[payload] <= UP_S + 0.05
             assert att is not None and len(att) == 33
-        assert truth == []  # the truth never passes through the channel
+        assert truths == []  # the truth never passes through the channel
         assert any(t.startswith("@ros2_lv/1/abcd/0/1/MP/%/%/tp_remote/%pose/") for t in mirrored)
         robot_token.undeclare()
     finally:
