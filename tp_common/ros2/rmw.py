@@ -218,8 +218,8 @@ def _decode_legacy(data: bytes) -> Attachment:
 
 def gid_for(token_key: str) -> bytes:
     """A publisher's 16-byte gid, derived from its liveliness token so that it is unique in the
-    graph and stable for the endpoint's life. (rmw_zenoh hashes the token with XXH3-128;
-    receivers treat the gid as opaque, so the hash used does not matter to them.)"""
+    graph and stable for the endpoint's life. (rmw_zenoh derives its own from the endpoint in
+    its own way; receivers treat the gid as opaque, so how it is made does not matter.)"""
     return hashlib.sha256(token_key.encode()).digest()[:GID_BYTES]
 
 
