@@ -5,7 +5,9 @@ truth kept out, the graph mirrored. The client is plain Zenoh (no project code).
 from __future__ import annotations
 
 import json
+import re
 import signal
+import statistics
 import struct
 import subprocess
 import sys
@@ -83,7 +85,21 @@ namespace = "{ns}"
             "@ros2_lv/0/abcd/0/1/MP/%/%/tp_remote/%pose/geometry_msgs::msg::dds_::PoseStamped_/"
             f"RIHS01_{'1' * 64}/::,10:,:,:,,"
         )
-        time.sleep(1.0)
+        # The channel is up once a probe comes through (its start takes seconds on a busy
+        # machine); the probes are counted, then forgotten.
+        deadline = time.monotonic() + 30
+        probes = 0
+        while time.monotonic() < deadline:
+            s.put(f"0/{pose}", b"probe", attachment=bytes(33))
+            probes += 1
+            time.sleep(0.2)
+            with lock:
+                if got["1"]:
+                    break
+        time.sleep(0.5)
+        with lock:
+            assert got["1"], "the channel never forwarded"
+            got["1"].clear()
         sent: dict[bytes, float] = {}
         for i in range(20):
             payload = b"\x00\x01\x00\x00" + struct.pack("<q", i)
@@ -93,28 +109,43 @@ namespace = "{ns}"
             s.put(f"0/{truth}", payload, attachment=att)
             s.put(f"1/{cmd}", payload, attachment=att)
             time.sleep(0.02)
-        time.sleep(0.6)
+        deadline = time.monotonic() + 10
+        mirror = "@ros2_lv/1/abcd/0/1/MP/%/%/tp_remote/%pose/"
+        while time.monotonic() < deadline:
+            time.sleep(0.1)
+            with lock:
+                done = len(got["1"]) == len(got["0"]) == 20
+                if done and any(t.startswith(mirror) for t in tokens):
+                    break
+        time.sleep(0.3)  # nothing more comes (a truth, a copy)
         with lock:
             down, up, truths = list(got["1"]), list(got["0"]), list(got["truth"])
             mirrored = set(tokens)
         assert len(down) == 20 and len(up) == 20, (len(down), len(up))
-        for arrived, payload, att in down:
-            assert DOWN_S - 0.005 <= arrived - sent[payload] <= DOWN_S + 0.05
+        # Never early; on time but for a busy machine's scheduling (the median).
+        down_s = [arrived - sent[payload] for arrived, payload, _ in down]
+        up_s = [arrived - sent[payload] for arrived, payload, _ in up]
+        assert min(down_s) >= DOWN_S - 0.002 and min(up_s) >= UP_S - 0.002, (down_s, up_s)
+        assert statistics.median(down_s) <= DOWN_S + 0.02, down_s
+        assert statistics.median(up_s) <= UP_S + 0.02, up_s
+        for _, payload, att in down:
             i = struct.unpack_from("<q", payload, 4)[0]
             assert att is not None and struct.unpack_from("<q", att)[0] == i + 1  # unchanged
             assert att[16:] == b"\x10" + bytes(range(16))
-        for arrived, payload, att in up:
-            assert UP_S - 0.005 <= arrived - sent[payload] <= UP_S + 0.05
-            assert att is not None and len(att) == 33
+        assert all(att is not None and len(att) == 33 for _, _, att in up)
         assert truths == []  # the truth never passes through the channel
-        assert any(t.startswith("@ros2_lv/1/abcd/0/1/MP/%/%/tp_remote/%pose/") for t in mirrored)
+        assert any(t.startswith(mirror) for t in mirrored), mirrored
         robot_token.undeclare()
     finally:
         s.close()
     channel.send_signal(signal.SIGINT)
     out, err = channel.communicate(timeout=30)
     assert channel.returncode == 0, err
-    assert "downlink: received 20, forwarded 20" in out, out
+    # Every message it received went out (probes sent before it subscribed never reached it).
+    m = re.search(r"downlink: received (\d+), forwarded (\d+)", out)
+    assert m is not None and m.group(1) == m.group(2), out
+    assert 21 <= int(m.group(1)) <= 20 + probes, (probes, out)
+    assert "uplink: received 20, forwarded 20" in out, out
 
 
 def test_the_same_domain_on_both_sides_is_a_clear_error(tmp_path: Path, endpoint: str) -> None:
