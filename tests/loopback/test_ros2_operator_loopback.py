@@ -116,3 +116,35 @@ def test_commands_go_out_as_the_configured_twist_with_the_attachment(cmd_type: s
         op.close()
     finally:
         s.close()
+
+
+def test_the_robot_is_present_while_its_cmd_vel_subscription_is_in_the_graph() -> None:
+    cfg = parse_config({"operator": {"interface": "ros2"}, "ros2": {"namespace": "robot1"}})
+    bad = BadMessages(logging.getLogger("test"))
+    presence = RobotPresence()
+    s = _session()
+    try:
+        op = RosOperator(s, cfg, Inbox(bad), presence, bad)
+        hash_ = m.type_hash(m.TWIST)
+        robot = (
+            "@ros2_lv/1/abc/0/3/MS/%/%robot1/tp_remote/%robot1%cmd_vel/"
+            f"geometry_msgs::msg::dds_::Twist_/{hash_}/::,10:,:,:,,"
+        )
+        other_type = robot.replace("Twist_", "TwistStamped_").replace(
+            hash_, m.type_hash(m.TWIST_STAMPED)
+        )
+        publisher = robot.replace("/MS/", "/MP/")
+        ignored = [s.liveliness().declare_token(k) for k in (other_type, publisher)]
+        token = s.liveliness().declare_token(robot)
+        _wait(lambda: bool(presence.changes))
+        assert presence.take_changes() == [True]
+        token.undeclare()
+        _wait(lambda: bool(presence.changes))
+        assert presence.take_changes() == [False]  # gone: the loop stops commanding
+        for t in ignored:
+            t.undeclare()
+        time.sleep(0.2)
+        assert presence.take_changes() == []  # a publisher, or another type, is not the robot
+        op.close()
+    finally:
+        s.close()
