@@ -1,5 +1,6 @@
-"""What run.mcap costs the operator, in-process: the loop thread's calls a wake-up and the
-writer thread's CPU, fed at a live run's rates for a while.
+"""What run.mcap costs the operator: the loop thread's calls a wake-up, the operator
+process's other CPU (the sender thread) and the writer process's, fed at a live run's
+rates for a while.
 
 The rates are the default run's: a wake-up every 4 ms handing over the 2 poses (500 Hz)
 that arrived, a truth batch of 10 every 20 ms, a display frame of three estimators at
@@ -17,9 +18,14 @@ import tempfile
 import time
 from pathlib import Path
 
-# Run from anywhere without this folder shadowing a package.
+# Run from anywhere without this folder shadowing a package or the standard library;
+# the folder is on the path only for _proc.
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _proc import cpu_s
+
+sys.path.pop(0)
 
 import numpy as np
 
@@ -46,9 +52,12 @@ def main() -> int:
     x, P = np.array([1.0, 2.0, 0.3]), np.diag([1e-4, 1e-4, 1e-5])
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "run.mcap"
-        rec = McapRecord(
+        rec = McapRecord.open(
             path, ["measured", "ekf", "asekf"], Frames(), pose_period_s=1 / 30, flush_period_s=1.0
         )
+        assert rec is not None, "the writer did not start"
+        writer_pid = rec.writer_pid
+        writer0 = cpu_s(writer_pid)
         per_wake_ns = np.zeros(wakes, dtype=np.int64)
         cpu0, main0, wall0 = time.process_time(), time.thread_time(), time.monotonic()
         for i in range(wakes):
@@ -68,15 +77,16 @@ def main() -> int:
             time.sleep(max(0.0, wall0 + (i + 1) * WAKE_S - time.monotonic()))
         wall = time.monotonic() - wall0
         main_cpu = time.thread_time() - main0
+        sender_cpu = time.process_time() - cpu0 - main_cpu
+        writer_cpu = cpu_s(writer_pid) - writer0
         summary = rec.close()
-        writer_cpu = time.process_time() - cpu0 - main_cpu
         size_mb = path.stat().st_size / 1e6
     p50, p99 = np.percentile(per_wake_ns, [50, 99]) / 1e3
     n = sum(summary["messages"].values())
     print(
         f"loop thread: {p50:.1f} us a wake-up (p50), p99 {p99:.1f} us, max "
-        f"{per_wake_ns.max() / 1e3:.0f} us; writer thread (and the file's close): "
-        f"{writer_cpu / wall * 100:.2f} % of one core; {n} messages, {n / wall:.0f}/s, "
+        f"{per_wake_ns.max() / 1e3:.0f} us; sender thread {sender_cpu / wall * 100:.2f} %, "
+        f"writer process {writer_cpu / wall * 100:.2f} % of one core; {n} messages, {n / wall:.0f}/s, "
         f"{size_mb / wall:.2f} MB/s on disk (lz4), dropped {summary['dropped_queue_full']}"
     )
     return 0

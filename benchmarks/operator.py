@@ -241,16 +241,22 @@ def compare_mcap(duration_s: float) -> int:
             rows.append((mcap, run_once(Path(d), "asekf", duration_s, mcap)))
     for mcap, r in rows:
         print(
-            f"run.mcap {'on ' if mcap else 'off'}: CPU main {r['cpu_main_pct']:.1f} % of one core; "
+            f"run.mcap {'on ' if mcap else 'off'}: CPU main {r['cpu_main_pct']:.1f} % of one core "
+            f"+ children (renderer, run.mcap writer) {r['cpu_children_pct']:.1f} %; "
             f"pose->estimate latency p50 {r['latency_p50_ms']:.3f} ms, p99 {r['latency_p99_ms']:.3f} ms; "
             f"period error p99 {r['period_error_p99_ms']:.2f} ms; ticks caught up {r['ticks_caught_up']}; "
             f"{r['mcap_messages']} messages recorded, {r['mcap_dropped']} dropped"
         )
-    on = [r["cpu_main_pct"] for mcap, r in rows if mcap]
-    off = [r["cpu_main_pct"] for mcap, r in rows if not mcap]
+
+    def mean(key: str, on: bool) -> float:
+        vals = [r[key] for mcap, r in rows if mcap == on]
+        return sum(vals) / len(vals)
+
     print(
-        f"run.mcap costs {sum(on) / len(on) - sum(off) / len(off):+.1f} % of one core "
-        f"(mean of {len(on)} runs each, AS-EKF N=150 with the display and the views)"
+        f"run.mcap costs the operator's process {mean('cpu_main_pct', True) - mean('cpu_main_pct', False):+.1f} % "
+        f"of one core, its children {mean('cpu_children_pct', True) - mean('cpu_children_pct', False):+.1f} % "
+        f"(mean of 2 runs each, AS-EKF N=150 with the display and the views); period error p99 "
+        f"{mean('period_error_p99_ms', False):.2f} ms off, {mean('period_error_p99_ms', True):.2f} ms on"
     )
     out = Path(__file__).parent / "results" / "operator_mcap.json"
     out.parent.mkdir(exist_ok=True)

@@ -28,30 +28,40 @@ Decisions made here:
   than the last one kept, reordered by the link, is skipped). The estimates are written
   with each display frame. Commands (50 Hz) and camera frames (10 Hz) are all kept: each
   command is a decision, and each frame is already at its own rate.
-* Cost. The loop's thread only appends to a queue (a few microseconds a wake-up); a writer
-  thread builds, encodes and writes the messages, waking every ``DRAIN_PERIOD_S`` and
-  handing the GIL back after each message (benchmarks/mcap_record.py). The
-  queue is bounded: if the disk stalls so long that it fills, messages are dropped and
-  counted rather than the loop blocked or the memory grown.
+* Cost. The loop's thread only appends to a queue (a few microseconds a wake-up). The
+  messages are built, encoded and written in a child process (:class:`McapRecord`), not
+  in a thread of the operator: a writer thread held the GIL the loop's wake-ups wait for
+  (the operator's command period p99 rose by 2 to 9 ms with it, in three invocations of
+  benchmarks/operator.py --mcap). A sender thread hands the child each 0.1 s's messages
+  as one pickled batch. The queue is bounded: if the writer stalls so long that it fills,
+  messages are dropped and counted rather than the loop blocked or the memory grown.
 * Interruptions. The writer closes a chunk and flushes the file every ``flush_period_s``
-  (``[operator.record]``), so a run killed outright loses at most that much: its file has
-  no summary, and MCAP readers read it to its last whole chunk and say it is truncated
-  (:func:`read_messages` does so too). A run that ends, normally or by an exception the
-  operator catches, finishes the file with its summary and indexes. Each run has its own
-  directory: no earlier run's file is ever touched.
-* Failure. A write that fails (a full disk) stops the recording with one error logged;
-  the run goes on.
+  (``[operator.record]``). A run that ends (normally, by a signal, or by an exception the
+  operator catches) finishes the file with its summary and indexes; so does an operator
+  killed outright, as the writer sees its socket close and finishes what it was sent.
+  Only if the writer dies too (a power loss, the process group killed) does the file end
+  at its last flushed chunk with no summary: MCAP readers read it to that chunk and say
+  it is truncated (:func:`read_messages` does too). Each run has its own directory: no
+  earlier run's file is ever touched.
+* Failure. A write that fails (a full disk) or a writer that dies stops the recording
+  with one error logged; the run goes on.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import signal
+import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import IO, Any, TypedDict
 
@@ -73,8 +83,13 @@ CMD_VEL_TOPIC = "/cmd_vel"
 CAMERA_TOPIC = "/camera/image_raw"
 #: The file's name in the run directory.
 FILE_NAME = "run.mcap"
-#: How often the writer thread wakes to write what the loop queued (s).
+#: How often the sender thread hands what the loop queued to the writer (s).
 DRAIN_PERIOD_S = 0.1
+#: How long the writer process may take to start, and to end once told (s).
+CHILD_START_TIMEOUT_S = 30.0
+CHILD_STOP_TIMEOUT_S = 10.0
+#: The writer process's nice value: below the operator's loop.
+WRITER_NICE = 10
 #: Queued messages at most (about 30 s of a run's messages at the default rates).
 MAX_QUEUED = 8192
 #: MCAP chunks close at this size, or at each flush, whichever comes first.
@@ -121,7 +136,7 @@ class McapSummary(TypedDict):
     path: str
     #: Messages written, by topic.
     messages: dict[str, int]
-    #: Dropped: the queue was full (the disk stalled); a value no message holds.
+    #: Dropped: the queue was full (the writer stalled); a value no message holds.
     dropped_queue_full: int
     dropped_bad: int
     #: The file was finished with its summary; else why not.
@@ -129,105 +144,40 @@ class McapSummary(TypedDict):
     error: str
 
 
-@dataclass
-class _Stats:
-    written: dict[str, int] = field(default_factory=dict)
-    dropped_queue_full: int = 0
-    dropped_bad: int = 0
-    failed: str = ""
+#: A message to write: (topic, log_time_ns, stamp_ns, *the message's values).
+Item = tuple[Any, ...]
 
 
-class McapRecord:
-    """Writes one run's ``run.mcap`` from a thread of its own.
+class RecordQueue:
+    """The loop's side: what to keep (the rates above), queued for the writer; bounded.
 
-    Parameters
-    ----------
-    path : the file to create (it must not exist).
-    estimators : the names of the estimators whose poses are recorded.
-    frames : the frames of the messages.
-    pose_period_s : the truth and the delayed pose are kept once a period (s) by stamp.
-    flush_period_s : a chunk is closed and the file flushed this often (s).
+    Only appends: no message is built here. Not thread-safe beyond what a deque is: one
+    thread calls the adders, another :meth:`take`.
     """
 
-    def __init__(
-        self,
-        path: Path,
-        estimators: Sequence[str],
-        frames: Frames,
-        *,
-        pose_period_s: float,
-        flush_period_s: float,
-    ) -> None:
-        self.path = path
-        self._frames = frames
+    def __init__(self, pose_period_s: float) -> None:
         self._pose_period_ns = round(pose_period_s * 1e9)
-        self._flush_period_s = flush_period_s
-        self._stream: IO[bytes] = path.open("xb")  # never an earlier run's file
-        self._writer = Writer(
-            self._stream, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.LZ4
-        )
-        self._writer.start(profile="ros2", library="telepresence-delay tp-operator")
-        topics = {
-            TRUTH_TOPIC: m.POSE_STAMPED,
-            POSE_TOPIC: m.POSE_STAMPED,
-            **{estimate_topic(n): m.POSE_WITH_COVARIANCE_STAMPED for n in estimators},
-            CMD_VEL_TOPIC: m.TWIST_STAMPED,
-            CAMERA_TOPIC: m.IMAGE,
-        }
-        schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        for topic, msgtype in topics.items():
-            if msgtype not in schemas:
-                schemas[msgtype] = self._writer.register_schema(
-                    msgtype, "ros2msg", m.msgdef(msgtype).encode()
-                )
-            self._channels[topic] = self._writer.register_channel(
-                topic,
-                "cdr",
-                schemas[msgtype],
-                {
-                    "offered_qos_profiles": OFFERED_QOS_PROFILES,
-                    "topic_type_hash": m.type_hash(msgtype),
-                },
-            )
-        self._writer.flush()  # the header, schemas and channels are on disk from the start
-        self._stats = _Stats(written=dict.fromkeys(topics, 0))
-        self._queue: deque[tuple[Any, ...]] = deque()
+        self._items: deque[Item] = deque()
         self._last_truth_ns = self._last_pose_ns = -(1 << 62)
-        self._stop = threading.Event()
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
-        self._thread.start()
+        #: Messages dropped because the queue was full.
+        self.dropped = 0
+        #: Nothing more is kept (the writer is gone).
+        self.stopped = False
 
-    @classmethod
-    def open(
-        cls,
-        path: Path,
-        estimators: Sequence[str],
-        frames: Frames,
-        *,
-        pose_period_s: float,
-        flush_period_s: float,
-    ) -> McapRecord | None:
-        """A recorder, or None (with one error logged) if the file cannot be created: a run
-        is not given up for its recording."""
-        try:
-            return cls(
-                path, estimators, frames, pose_period_s=pose_period_s, flush_period_s=flush_period_s
-            )
-        except OSError as exc:
-            log.error("run.mcap: not recorded (%s: %s); the run goes on", type(exc).__name__, exc)
-            return None
-
-    # -- what the loop's thread calls: appends, nothing else ---------------------------
-
-    def _put(self, item: tuple[Any, ...]) -> None:
-        if self._stats.failed:  # the recording stopped: nothing more is kept
+    def _put(self, item: Item) -> None:
+        if self.stopped:
             return
-        if len(self._queue) >= MAX_QUEUED:
-            self._stats.dropped_queue_full += 1
+        if len(self._items) >= MAX_QUEUED:
+            self.dropped += 1
             return
-        self._queue.append(item)
+        self._items.append(item)
+
+    def take(self) -> list[Item]:
+        """Everything queued so far, oldest first."""
+        items, pop = [], self._items.popleft
+        while self._items:
+            items.append(pop())
+        return items
 
     def truth(self, poses: Sequence[Pose]) -> None:
         """The truth poses received (oldest first): one a pose period is kept, logged at its
@@ -258,9 +208,55 @@ class McapRecord:
         """A delayed camera frame, taken by the loop at ``arrived_ns``."""
         self._put((CAMERA_TOPIC, arrived_ns, frame.stamp_ns, frame.width, frame.height, frame.data))
 
-    # -- the writer thread --------------------------------------------------------------
 
-    def _encode(self, item: tuple[Any, ...]) -> bytes:
+class McapFile:
+    """Writes queued items to a new MCAP file as ROS 2 messages (one thread; no I/O but the
+    file's).
+
+    Parameters
+    ----------
+    path : the file to create (it must not exist: never an earlier run's).
+    estimators : the estimators whose poses are recorded (a topic each).
+    frames : the frames of the messages.
+    """
+
+    def __init__(self, path: Path, estimators: Sequence[str], frames: Frames) -> None:
+        self.path = path
+        self._frames = frames
+        self._stream: IO[bytes] = path.open("xb")
+        self._writer = Writer(
+            self._stream, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.LZ4
+        )
+        self._writer.start(profile="ros2", library="telepresence-delay tp-operator")
+        topics = {
+            TRUTH_TOPIC: m.POSE_STAMPED,
+            POSE_TOPIC: m.POSE_STAMPED,
+            **{estimate_topic(n): m.POSE_WITH_COVARIANCE_STAMPED for n in estimators},
+            CMD_VEL_TOPIC: m.TWIST_STAMPED,
+            CAMERA_TOPIC: m.IMAGE,
+        }
+        schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        for topic, msgtype in topics.items():
+            if msgtype not in schemas:
+                schemas[msgtype] = self._writer.register_schema(
+                    msgtype, "ros2msg", m.msgdef(msgtype).encode()
+                )
+            self._channels[topic] = self._writer.register_channel(
+                topic,
+                "cdr",
+                schemas[msgtype],
+                {
+                    "offered_qos_profiles": OFFERED_QOS_PROFILES,
+                    "topic_type_hash": m.type_hash(msgtype),
+                },
+            )
+        self._writer.flush()  # the header, schemas and channels are on disk from the start
+        #: Messages written, by topic; dropped because no message can hold them.
+        self.written = dict.fromkeys(topics, 0)
+        self.dropped_bad = 0
+
+    def _encode(self, item: Item) -> bytes:
         topic, _log_ns, stamp_ns, *rest = item
         f = self._frames
         if topic in (TRUTH_TOPIC, POSE_TOPIC):
@@ -277,70 +273,228 @@ class McapRecord:
         msg = m.pose_with_covariance_stamped(stamp_ns, f.world, x, y, yaw, P)
         return m.encode(msg, m.POSE_WITH_COVARIANCE_STAMPED)
 
-    def _drain(self) -> None:
-        queue, writer, stats = self._queue, self._writer, self._stats
-        while queue and not stats.failed:
-            item = queue.popleft()
+    def write(self, items: Sequence[Item]) -> None:
+        """Write ``items`` (a message each); one no message can hold is dropped and counted.
+
+        Raises OSError when the file cannot be written.
+        """
+        for item in items:
             topic, log_ns, stamp_ns = item[0], item[1], item[2]
             try:
                 data = self._encode(item)
-            except ValueError as exc:  # a value no message can hold (a stamp past 2038)
-                stats.dropped_bad += 1
+            except (ValueError, KeyError) as exc:  # a stamp past 2038; an unknown topic
+                self.dropped_bad += 1
                 log.warning("run.mcap: a %s message not written: %s", topic, exc)
                 continue
-            seq = stats.written[topic]
-            writer.add_message(self._channels[topic], log_ns, data, stamp_ns, seq)
-            stats.written[topic] = seq + 1
-            # Hand the GIL back after each message: the loop's thread would otherwise wait
-            # up to the interpreter's switch interval (5 ms) while a batch is written.
-            time.sleep(0)
+            seq = self.written[topic]
+            self._writer.add_message(self._channels[topic], log_ns, data, stamp_ns, seq)
+            self.written[topic] = seq + 1
 
-    def _run(self) -> None:
-        next_flush = time.monotonic() + self._flush_period_s
-        while True:
-            stopping = self._stop.wait(DRAIN_PERIOD_S)
-            try:
-                self._drain()
-                if stopping:
-                    self._writer.finish()
-                    self._stream.close()
-                    return
-                if time.monotonic() >= next_flush:
-                    next_flush = time.monotonic() + self._flush_period_s
-                    self._writer.flush()
-            except OSError as exc:  # a full disk
-                self._fail(exc)
-                return
+    def flush(self) -> None:
+        """Close the chunk and put what is written on disk (a killed run keeps it)."""
+        self._writer.flush()
 
-    def _fail(self, exc: Exception) -> None:
-        self._stats.failed = f"{type(exc).__name__}: {exc}"
-        log.error("run.mcap: recording stopped (%s); the run goes on", self._stats.failed)
+    def finish(self) -> None:
+        """Write the summary and indexes and close the file."""
+        self._writer.finish()
+        self._stream.close()
+
+    def abandon(self) -> None:
+        """Close the file as it is (after a failed write)."""
         try:
             self._stream.close()
         except OSError:
             pass
+
+
+class McapRecord:
+    """Writes one run's ``run.mcap`` from a child process, fed by a thread of the operator.
+
+    The loop's thread calls :meth:`truth`, :meth:`pose`, :meth:`estimate`, :meth:`command`
+    and :meth:`camera` (appends to a :class:`RecordQueue`). A sender thread hands what was
+    queued to the child every ``DRAIN_PERIOD_S`` as one pickled batch (C work: the GIL is
+    the loop's again at once; a stalled child blocks the sender, not the loop). The child,
+    at a lower priority, builds, encodes and writes the messages (:class:`McapFile`), and
+    finishes the file when told to or when the operator is gone (its end of the socket
+    closed): even a killed operator's file gets its summary.
+
+    Use :meth:`open`, which waits for the child to have created the file.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        conn: Connection,
+        proc: subprocess.Popen[bytes],
+        pose_period_s: float,
+    ) -> None:
+        self.path = path
+        self._conn = conn
+        self._proc = proc
+        self._queue = RecordQueue(pose_period_s)
+        q = self._queue
+        # What the loop calls: the queue's own methods, with no call in between.
+        self.truth, self.pose, self.estimate = q.truth, q.pose, q.estimate
+        self.command, self.camera = q.command, q.camera
+        self._failed = ""
+        self._closed = False
+        self._summary: McapSummary | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._send, name="mcap-sender", daemon=True)
+        self._thread.start()
+
+    @property
+    def writer_pid(self) -> int:
+        """The writer process's id (its CPU is the recording's)."""
+        return self._proc.pid
+
+    @classmethod
+    def open(
+        cls,
+        path: Path,
+        estimators: Sequence[str],
+        frames: Frames,
+        *,
+        pose_period_s: float,
+        flush_period_s: float,
+        timeout_s: float = CHILD_START_TIMEOUT_S,
+    ) -> McapRecord | None:
+        """Start the writer and wait for it to have created ``path``; None (with one error
+        logged) if it could not: a run is not given up for its recording."""
+        # A fresh interpreter over a private socket pair, as the renderer: nothing of the
+        # operator's threads and sessions is inherited.
+        mine, theirs = socket.socketpair()
+        proc = subprocess.Popen(
+            [sys.executable, "-m", __name__, str(theirs.fileno())],
+            pass_fds=(theirs.fileno(),),
+            stdin=subprocess.DEVNULL,
+        )
+        theirs.close()
+        conn = Connection(mine.detach())
+        error = ""
+        try:
+            conn.send((str(path), list(estimators), frames, flush_period_s))
+            if not conn.poll(timeout_s):
+                error = f"the writer did not start within {timeout_s:.0f} s"
+            else:
+                reply = conn.recv()
+                error = "" if reply == ("ready",) else str(reply[1])
+        except (OSError, EOFError) as exc:
+            error = f"the writer process ended ({type(exc).__name__})"
+        if error:
+            log.error("run.mcap: not recorded (%s); the run goes on", error)
+            conn.close()
+            _end(proc)
+            return None
+        return cls(path, conn, proc, pose_period_s)
+
+    def _send(self) -> None:
+        queue, conn = self._queue, self._conn
+        while True:
+            stopping = self._stop.wait(DRAIN_PERIOD_S)
+            batch = queue.take()
+            try:
+                if batch:
+                    conn.send(batch)
+                if stopping:
+                    conn.send(None)
+                    return
+            except OSError as exc:  # the child is gone
+                self._failed = f"the writer process ended ({type(exc).__name__}: {exc})"
+                log.error("run.mcap: recording stopped (%s); the run goes on", self._failed)
+                queue.stopped = True
+                return
 
     def close(self, timeout_s: float = 30.0) -> McapSummary:
         """Write what is queued, finish the file (summary, indexes), and say what was written.
 
         Idempotent; ``metrics.json`` keeps the summary under ``"mcap"``.
         """
-        if not self._closed:
-            self._closed = True
-            self._stop.set()
-            self._thread.join(timeout_s)
-            if self._thread.is_alive():
-                self._stats.failed = f"the writer did not finish within {timeout_s:.0f} s"
-                log.error("run.mcap: %s; the file may be truncated", self._stats.failed)
-        stats = self._stats
-        return {
+        if self._summary is not None:
+            return self._summary
+        self._stop.set()
+        self._thread.join(timeout_s)
+        written: dict[str, int] = {}
+        dropped_bad, error = 0, self._failed
+        try:
+            if not error and self._conn.poll(timeout_s):
+                _, written, dropped_bad, error = self._conn.recv()
+            elif not error:
+                error = f"the writer did not finish within {timeout_s:.0f} s"
+        except (OSError, EOFError) as exc:
+            error = error or f"the writer process ended ({type(exc).__name__})"
+        self._conn.close()
+        _end(self._proc)
+        if error:
+            log.error("run.mcap: %s; the file may be truncated", error)
+        self._summary = {
             "path": str(self.path),
-            "messages": dict(stats.written),
-            "dropped_queue_full": stats.dropped_queue_full,
-            "dropped_bad": stats.dropped_bad,
-            "complete": not stats.failed,
-            "error": stats.failed,
+            "messages": written,
+            "dropped_queue_full": self._queue.dropped,
+            "dropped_bad": dropped_bad,
+            "complete": not error,
+            "error": error,
         }
+        return self._summary
+
+
+def _end(proc: subprocess.Popen[bytes]) -> None:
+    """Wait for the writer process to end; kill it if it does not."""
+    try:
+        proc.wait(CHILD_STOP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def serve(conn: Connection) -> None:
+    """The writer process: create the file, write each batch received, flush every flush
+    period, and finish the file at ``None`` (answering what was written) or when the
+    operator's end of ``conn`` closes."""
+    # The operator decides when the writer stops (a Ctrl-C or a SIGTERM reaches the
+    # whole process group): it finishes the file at the end of its input, whatever
+    # ended it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # Below the operator when the two compete for a core. Not SCHED_IDLE, as the
+    # renderer: a starved writer would drop the run's messages, not just frames.
+    os.nice(WRITER_NICE)
+    try:
+        path, estimators, frames, flush_period_s = conn.recv()
+    except EOFError:
+        return
+    try:
+        f = McapFile(Path(path), estimators, frames)
+    except OSError as exc:
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ready",))
+    error = ""
+    next_flush = time.monotonic() + flush_period_s
+    while True:
+        try:
+            ready = conn.poll(max(0.0, next_flush - time.monotonic()))
+            batch = conn.recv() if ready else []
+        except (EOFError, OSError):  # the operator is gone: finish what it sent
+            batch = None
+        try:
+            if batch is None:
+                if not error:
+                    f.finish()
+                break
+            if not error:
+                f.write(batch)
+                if time.monotonic() >= next_flush:
+                    next_flush = time.monotonic() + flush_period_s
+                    f.flush()
+        except OSError as exc:  # a full disk: keep reading (the sender never blocks)
+            error = f"{type(exc).__name__}: {exc}"
+            log.error("run.mcap: recording stopped (%s); the run goes on", error)
+            f.abandon()
+    try:
+        conn.send(("done", f.written, f.dropped_bad, error))
+    except OSError:
+        pass
 
 
 @dataclass(frozen=True)
@@ -387,3 +541,7 @@ def read_messages(path: Path) -> ReadResult:
     if not complete and not reason:
         reason = "truncated: the file ends without its footer"
     return ReadResult(out, complete and not reason, reason)
+
+
+if __name__ == "__main__":
+    serve(Connection(int(sys.argv[1])))

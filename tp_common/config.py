@@ -538,9 +538,10 @@ class ConsoleConfig:
 class RecordConfig:
     """What a run records beside the display's ``operator.rrd`` (``[operator.record]``)."""
 
-    #: Write ``run.mcap`` (the run as ROS 2 messages, docs/ros2.md) in the run directory.
+    #: Write ``run.mcap`` (the run as ROS 2 messages, docs/recording.md) in the run directory.
     mcap: bool = True
-    #: How often ``run.mcap`` is flushed to disk (s): the most a killed run loses.
+    #: How often ``run.mcap`` is flushed to disk (s): the most of it lost if the operator
+    #: and its writer process are both killed.
     mcap_flush_period_s: float = 1.0
 
     def validate(self) -> None:

@@ -1,10 +1,12 @@
 """run.mcap from a real run (robot, channel and operator as processes): read back with the
 project's reader and rosbags' rosbag2 reader, checked against metrics.json and the truth,
-converted by rerun's own MCAP support; and a killed operator's file read to its last chunk."""
+converted by rerun's own MCAP support; a killed operator's file finished by its writer, and
+a file whose writer was killed too read to its last chunk."""
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -23,6 +25,8 @@ from operator_site.mcap_record import (
     CMD_VEL_TOPIC,
     POSE_TOPIC,
     TRUTH_TOPIC,
+    Frames,
+    McapRecord,
     estimate_topic,
     read_messages,
 )
@@ -159,11 +163,24 @@ def test_a_run_writes_run_mcap_beside_its_rrd(
     np.testing.assert_allclose(first_truth_xy, truth[0][1:3], atol=1e-6)
 
 
-def test_a_killed_operator_leaves_a_file_read_to_its_last_chunk(
+def _writer_pid(operator_pid: int) -> int:
+    """The operator's run.mcap writer process (``python -m operator_site.mcap_record``)."""
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+                cmdline = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if int(stat[1]) == operator_pid and b"operator_site.mcap_record" in cmdline:
+                return int(entry.name)
+    raise AssertionError("no run.mcap writer process")
+
+
+def _start_and_wait_for_recording(
     tmp_path: Path, endpoint: str, procs: list[subprocess.Popen[str]]
-) -> None:
-    """SIGKILL (no handler runs): run.mcap has no summary, and is read to its last
-    flushed chunk, at most [operator.record] mcap_flush_period_s before the kill."""
+) -> tuple[subprocess.Popen[str], Path]:
+    """A long run, once a few seconds of it are in run.mcap."""
     cfg_path = _config(tmp_path, endpoint, legs=3, leg_m=1.5)
     cfg_path.write_text(cfg_path.read_text() + "[operator.record]\nmcap_flush_period_s = 0.5\n")
     cfg = str(cfg_path)
@@ -172,24 +189,64 @@ def test_a_killed_operator_leaves_a_file_read_to_its_last_chunk(
     operator = start("operator_site", "--config", cfg)
     procs.append(operator)
     deadline = time.monotonic() + 90.0
-    path = None
     while time.monotonic() < deadline and operator.poll() is None:
         runs = list((tmp_path / "runs").glob("*/run.mcap"))
-        if runs and runs[0].stat().st_size > 200_000:  # a few seconds of the run on disk
-            path = runs[0]
-            break
+        if runs and runs[0].stat().st_size > 100_000:  # a few seconds of the run on disk
+            time.sleep(1.0)
+            return operator, runs[0]
         time.sleep(0.2)
-    assert path is not None and operator.poll() is None, "the run did not get going"
-    time.sleep(1.0)
+    raise AssertionError(f"the run did not get going: {operator.poll()}")
+
+
+def test_a_killed_operator_still_gets_a_finished_file(
+    tmp_path: Path, endpoint: str, procs: list[subprocess.Popen[str]]
+) -> None:
+    """SIGKILL the operator (no handler runs): its writer process sees the socket close,
+    writes what it was sent and finishes the file with its summary, then ends."""
+    operator, path = _start_and_wait_for_recording(tmp_path, endpoint, procs)
+    writer = _writer_pid(operator.pid)
     operator.send_signal(signal.SIGKILL)
     operator.wait(timeout=10)
     killed_at_ns = time.time_ns()
-    assert not (path.parent / "metrics.json").exists()  # it really died mid-run
+    deadline = time.monotonic() + 30.0
+    while Path(f"/proc/{writer}").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not Path(f"/proc/{writer}").exists(), "the writer outlived its operator"
+    assert not (path.parent / "metrics.json").exists()  # the operator really died mid-run
+    res = read_messages(path)
+    assert res.complete, res.truncated_reason
+    topics = {t for t, _, _ in res.messages}
+    assert {TRUTH_TOPIC, POSE_TOPIC, CMD_VEL_TOPIC, estimate_topic("asekf")} <= topics
+    # What the sender had handed over: all but the last 0.1 s (its period) before the kill.
+    last_log_ns = max(log_ns for _, log_ns, _ in res.messages)
+    assert (killed_at_ns - last_log_ns) * 1e-9 < 2.0
+
+
+def test_a_writer_killed_with_its_operator_leaves_a_file_read_to_its_last_chunk(
+    tmp_path: Path, endpoint: str, procs: list[subprocess.Popen[str]]
+) -> None:
+    """Both killed (a power loss, the process group killed): run.mcap has no summary and
+    is read to its last flushed chunk, at most mcap_flush_period_s before the kill."""
+    operator, path = _start_and_wait_for_recording(tmp_path, endpoint, procs)
+    writer = _writer_pid(operator.pid)
+    os.kill(writer, signal.SIGKILL)
+    operator.send_signal(signal.SIGKILL)
+    operator.wait(timeout=10)
+    killed_at_ns = time.time_ns()
     res = read_messages(path)
     assert not res.complete and res.truncated_reason.startswith("truncated")
     topics = {t for t, _, _ in res.messages}
     assert {TRUTH_TOPIC, POSE_TOPIC, CMD_VEL_TOPIC, estimate_topic("asekf")} <= topics
     last_log_ns = max(log_ns for _, log_ns, _ in res.messages)
-    # Lost at most the flush period and the writer's wake-up before the kill (and the
-    # time the kill took to be seen): generous on a shared machine.
+    # The flush period (0.5 s), the sender's (0.1 s), the time the kills took: generous.
     assert (killed_at_ns - last_log_ns) * 1e-9 < 3.0
+
+
+def test_a_file_that_cannot_be_created_is_a_run_without_it(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The writer process cannot create the file: one error, no recorder, no process left."""
+    missing = tmp_path / "no such directory" / "run.mcap"
+    rec = McapRecord.open(missing, ["asekf"], Frames(), pose_period_s=0.1, flush_period_s=1.0)
+    assert rec is None
+    assert "run.mcap: not recorded (FileNotFoundError" in caplog.text

@@ -1,6 +1,7 @@
-"""run.mcap's writer (operator_site/mcap_record.py) without the network: what is kept at
-which rate, the values and stamps read back, a killed run's file read to its last chunk,
-and the file as rosbag2 (through rosbags' reader) sees it."""
+"""run.mcap's two halves (operator_site/mcap_record.py) in one process, with no socket or
+child: what the loop's queue keeps at which rate, the file's values and stamps read back,
+a file cut short read to its last chunk, and the file as rosbag2 (through rosbags'
+reader) sees it. tests/process/test_mcap_process.py runs the writer process in a real run."""
 
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ from operator_site.mcap_record import (
     POSE_TOPIC,
     TRUTH_TOPIC,
     Frames,
-    McapRecord,
+    McapFile,
+    RecordQueue,
     estimate_topic,
     read_messages,
 )
@@ -31,10 +33,25 @@ STEP_NS = 2_000_000  # 500 Hz
 FRAMES = Frames("map", "base_link", "camera_link")
 
 
-def _record(path: Path, flush_period_s: float = 1.0) -> McapRecord:
-    return McapRecord(
-        path, ["measured", "asekf"], FRAMES, pose_period_s=1 / 30, flush_period_s=flush_period_s
-    )
+class _Record:
+    """The queue and the file, joined in one thread as the writer process joins them."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.queue = RecordQueue(1 / 30)
+        self.file = McapFile(path, ["measured", "asekf"], FRAMES)
+
+    def write(self) -> None:
+        self.file.write(self.queue.take())
+
+    def close(self) -> McapFile:
+        self.write()
+        self.file.finish()
+        return self.file
+
+
+def _record(path: Path) -> _Record:
+    return _Record(path)
 
 
 def _by_topic(path: Path) -> dict[str, list[tuple[int, object]]]:
@@ -53,19 +70,19 @@ def test_rates_values_and_stamps_read_back(tmp_path: Path) -> None:
     cov = np.array([[1e-4, 2e-5, 0.0], [2e-5, 3e-4, 1e-6], [0.0, 1e-6, 5e-5]])
     for k in range(500):  # one second at the robot's 500 Hz
         t = T0_NS + k * STEP_NS
-        rec.truth([Pose(k, t, k, 0.001 * k, 0.5, 0.2)])
-        rec.pose(Pose(k, t, k, 0.001 * k, 0.5, 0.2), t + 100_000_000)  # 0.1 s late
+        rec.queue.truth([Pose(k, t, k, 0.001 * k, 0.5, 0.2)])
+        rec.queue.pose(Pose(k, t, k, 0.001 * k, 0.5, 0.2), t + 100_000_000)  # 0.1 s late
         if k % 17 == 0:  # a display frame
-            rec.estimate("asekf", t, t + 50_000, np.array([0.001 * k, 0.5, 0.2]), cov)
+            rec.queue.estimate("asekf", t, t + 50_000, np.array([0.001 * k, 0.5, 0.2]), cov)
         if k % 10 == 0:
-            rec.command(CmdVel(k // 10, t, 0.3, -0.5, "op"))
+            rec.queue.command(CmdVel(k // 10, t, 0.3, -0.5, "op"))
         if k % 50 == 0:
-            rec.camera(CameraFrame(k, t, k, 16, 12, rgb.tobytes()), t + 120_000_000)
-    summary = rec.close()
-    assert summary["complete"] and summary["dropped_queue_full"] == 0
+            rec.queue.camera(CameraFrame(k, t, k, 16, 12, rgb.tobytes()), t + 120_000_000)
+    f = rec.close()
+    assert rec.queue.dropped == 0 and f.dropped_bad == 0
     topics = _by_topic(path)
     counts = {t: len(v) for t, v in topics.items()}
-    assert counts == {t: n for t, n in summary["messages"].items() if n}
+    assert counts == {t: n for t, n in f.written.items() if n}
     # 500 Hz kept at the display's 30 Hz, the first pose of each period by stamp.
     assert counts[TRUTH_TOPIC] == counts[POSE_TOPIC] == 30
     assert counts[estimate_topic("asekf")] == 30 and counts[CMD_VEL_TOPIC] == 50
@@ -100,7 +117,7 @@ def test_a_reordered_older_pose_is_not_kept(tmp_path: Path) -> None:
     rec = _record(tmp_path / "run.mcap")
     for k in (0, 20, 5, 17, 40):  # steps of 2 ms; 5 and 17 arrive after 20 (reordered)
         t = T0_NS + k * STEP_NS
-        rec.pose(Pose(k, t, k, float(k), 0.0, 0.0), t)
+        rec.queue.pose(Pose(k, t, k, float(k), 0.0, 0.0), t)
     rec.close()
     kept = [m.pose_from_msg(msg, m.POSE_STAMPED)[1] for _, msg in _by_topic(rec.path)[POSE_TOPIC]]
     # 20 is 40 ms after 0: kept; 5 and 17 are older than 20: skipped; 40 is 40 ms after 20.
@@ -113,8 +130,8 @@ def test_the_file_is_rosbag2s(tmp_path: Path) -> None:
     rec = _record(tmp_path / "run.mcap")
     for k in range(100):
         t = T0_NS + k * STEP_NS
-        rec.truth([Pose(k, t, k, 1.0, 2.0, 0.0)])
-        rec.command(CmdVel(k, t, 0.1, 0.0, "op"))
+        rec.queue.truth([Pose(k, t, k, 1.0, 2.0, 0.0)])
+        rec.queue.command(CmdVel(k, t, 0.1, 0.0, "op"))
     rec.close()
     with Reader(rec.path) as bag:
         found = {c.topic: (c.msgtype, c.msgcount) for c in bag.connections}
@@ -131,28 +148,27 @@ def test_the_file_is_rosbag2s(tmp_path: Path) -> None:
         assert ts == T0_NS and twist == (0.1, 0.0)
 
 
-def test_a_killed_run_is_read_to_its_last_flushed_chunk(tmp_path: Path) -> None:
-    """The bytes on disk while the writer runs, as a SIGKILL would leave them."""
-    rec = _record(tmp_path / "run.mcap", flush_period_s=0.05)
+def test_a_file_cut_short_is_read_to_its_last_flushed_chunk(tmp_path: Path) -> None:
+    """The bytes on disk while the file is being written, as a writer killed with its
+    operator (a power loss) leaves them: no summary, every flushed chunk readable."""
+    rec = _record(tmp_path / "run.mcap")
     for k in range(300):
-        t = T0_NS + k * STEP_NS
-        rec.command(CmdVel(k, t, 0.1 * (k % 3), 0.0, "op"))
-    deadline = time.monotonic() + 10.0
-    while rec.path.stat().st_size < 2000 and time.monotonic() < deadline:
-        time.sleep(0.02)
-    time.sleep(0.3)  # the writer has flushed: every command is in a closed chunk
+        rec.queue.command(CmdVel(k, T0_NS + k * STEP_NS, 0.1 * (k % 3), 0.0, "op"))
+    rec.write()
+    rec.file.flush()
+    for k in range(300, 310):  # written after the last flush: in no closed chunk yet
+        rec.queue.command(CmdVel(k, T0_NS + k * STEP_NS, 0.0, 0.0, "op"))
+    rec.write()
     cut = tmp_path / "killed.mcap"
     cut.write_bytes(rec.path.read_bytes())
     rec.close()
     res = read_messages(cut)
     assert not res.complete and res.truncated_reason.startswith("truncated")
     assert len(res.messages) == 300
-    assert [m.twist_from_msg(msg, m.TWIST_STAMPED)[0] for _, _, msg in res.messages][:3] == [
-        0.0,
-        0.1,
-        0.2,
-    ]
-    # Cut inside the last chunk: the chunks before it are read, the file said truncated.
+    speeds = [m.twist_from_msg(msg, m.TWIST_STAMPED)[0] for _, _, msg in res.messages]
+    assert speeds[:3] == [0.0, 0.1, 0.2]
+    assert read_messages(rec.path).complete and len(read_messages(rec.path).messages) == 310
+    # Cut inside a chunk: the chunks before it are read, the file said truncated.
     data = rec.path.read_bytes()
     half = tmp_path / "half.mcap"
     half.write_bytes(data[: len(data) // 2])
@@ -165,49 +181,44 @@ def test_an_earlier_file_is_never_overwritten(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     path.write_bytes(b"an earlier run")
     with pytest.raises(FileExistsError):
-        _record(path)
+        McapFile(path, ["asekf"], FRAMES)
     assert path.read_bytes() == b"an earlier run"
 
 
-def test_a_file_that_cannot_be_created_is_not_a_failed_run(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
-) -> None:
-    missing = tmp_path / "no such directory" / "run.mcap"
-    rec = McapRecord.open(missing, ["asekf"], FRAMES, pose_period_s=0.1, flush_period_s=1.0)
-    assert rec is None
-    assert "run.mcap: not recorded (FileNotFoundError" in caplog.text
-
-
-def test_a_full_queue_drops_and_counts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A disk that stalls never blocks the loop or grows the memory: past the bound the
-    messages are dropped, counted, and said so in the summary."""
+def test_a_full_queue_drops_and_counts(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A writer that stalls never blocks the loop or grows the memory: past the bound the
+    messages are dropped and counted."""
     monkeypatch.setattr(mcap_record, "MAX_QUEUED", 10)
-    rec = _record(tmp_path / "run.mcap")
-    for k in range(1000):  # faster than the writer's first wake-up, 0.1 s away
-        rec.command(CmdVel(k, T0_NS + k, 0.0, 0.0, "op"))
-    summary = rec.close()
-    written = summary["messages"][CMD_VEL_TOPIC]
-    assert summary["dropped_queue_full"] > 0
-    assert written + summary["dropped_queue_full"] == 1000
+    queue = RecordQueue(1 / 30)
+    for k in range(1000):
+        queue.command(CmdVel(k, T0_NS + k, 0.0, 0.0, "op"))
+    assert len(queue.take()) == 10 and queue.dropped == 990
+    queue.command(CmdVel(0, T0_NS, 0.0, 0.0, "op"))  # room again once taken
+    assert len(queue.take()) == 1 and queue.take() == []
+    queue.stopped = True  # the writer is gone: nothing more is kept
+    queue.command(CmdVel(0, T0_NS, 0.0, 0.0, "op"))
+    assert queue.take() == []
 
 
 def test_a_message_no_ros_time_can_hold_is_dropped_not_fatal(tmp_path: Path) -> None:
     rec = _record(tmp_path / "run.mcap")
-    rec.command(CmdVel(0, 2**31 * 1_000_000_000, 0.0, 0.0, "op"))  # after 2038: no int32 sec
-    rec.command(CmdVel(1, T0_NS, 0.2, 0.0, "op"))
-    summary = rec.close()
-    assert summary["dropped_bad"] == 1 and summary["complete"]
+    rec.queue.command(CmdVel(0, 2**31 * 1_000_000_000, 0.0, 0.0, "op"))  # no int32 seconds
+    rec.queue.command(CmdVel(1, T0_NS, 0.2, 0.0, "op"))
+    f = rec.close()
+    assert f.dropped_bad == 1 and f.written[CMD_VEL_TOPIC] == 1
     (only,) = _by_topic(rec.path)[CMD_VEL_TOPIC]
     assert m.twist_from_msg(only[1], m.TWIST_STAMPED) == (0.2, 0.0)
 
 
-def test_loop_thread_cost_is_an_append(tmp_path: Path) -> None:
+def test_loop_thread_cost_is_an_append() -> None:
     """What the operator's loop pays a call (generous bound: a busy shared machine)."""
-    rec = _record(tmp_path / "run.mcap")
+    queue = RecordQueue(1 / 30)
     n = 2000
     t0 = time.perf_counter()
     for k in range(n):
-        rec.pose(Pose(k, T0_NS + k * STEP_NS, k, 0.0, 0.0, 0.0), T0_NS)
+        queue.pose(Pose(k, T0_NS + k * STEP_NS, k, 0.0, 0.0, 0.0), T0_NS)
     per_call_us = (time.perf_counter() - t0) / n * 1e6
-    rec.close()
     assert per_call_us < 50.0 and math.isfinite(per_call_us)
+    # 4 s of poses at 500 Hz: one kept every 17 steps (34 ms, the first at least 1/30 s
+    # after the last one kept).
+    assert len(queue.take()) == -(-n // 17)
