@@ -30,11 +30,12 @@ Decisions made here:
   command is a decision, and each frame is already at its own rate.
 * Cost. The loop's thread only appends to a queue (a few microseconds a wake-up). The
   messages are built, encoded and written in a child process (:class:`McapRecord`), not
-  in a thread of the operator: a writer thread held the GIL the loop's wake-ups wait for
-  (the operator's command period p99 rose by 2 to 9 ms with it, in three invocations of
-  benchmarks/operator.py --mcap). A sender thread hands the child each 0.1 s's messages
-  as one pickled batch. The queue is bounded: if the writer stalls so long that it fills,
-  messages are dropped and counted rather than the loop blocked or the memory grown.
+  in a thread of the operator: a writer thread holds the GIL the loop's wake-ups wait for
+  (with one, the operator's command period p99 was higher in each of six runs of
+  benchmarks/operator.py --mcap than in the run without it, by 1.3 to 9 ms). A sender
+  thread hands the child each 0.1 s's messages as one pickled batch. The queue is
+  bounded: if the writer stalls so long that it fills, messages are dropped and counted
+  rather than the loop blocked or the memory grown.
 * Interruptions. The writer closes a chunk and flushes the file every ``flush_period_s``
   (``[operator.record]``). A run that ends (normally, by a signal, or by an exception the
   operator catches) finishes the file with its summary and indexes; so does an operator
