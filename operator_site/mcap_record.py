@@ -97,8 +97,10 @@ MAX_QUEUED = 8192
 CHUNK_SIZE_BYTES = 1 << 20
 
 #: rosbag2's QoS of a reliable, volatile, keep-last-10 publisher with no deadline,
-#: lifespan or lease (the integer form every rosbag2 since Foxy reads). MCAP's ros2
-#: profile requires the key; ``ros2 bag play`` offers its topics with it.
+#: lifespan or lease. MCAP's ros2 profile requires the key; ``ros2 bag play`` offers its
+#: topics with it. The integer form: rosbag2's MCAP storage gives a bare file (no
+#: metadata.yaml) metadata version 2, and decodes versions up to 8 as integers (its
+#: rosbag2_storage/qos.cpp; the names "reliable", "volatile" are for version 9 on).
 OFFERED_QOS_PROFILES = """\
 - history: 1
   depth: 10
@@ -252,6 +254,9 @@ class McapFile:
                     "topic_type_hash": m.type_hash(msgtype),
                 },
             )
+        # rosbag2 reads the distribution from this record (mcap_storage.cpp); the types'
+        # definitions and hashes are Jazzy's.
+        self._writer.add_metadata("rosbag2", {"ROS_DISTRO": "jazzy"})
         self._writer.flush()  # the header, schemas and channels are on disk from the start
         #: Messages written, by topic; dropped because no message can hold them.
         self.written = dict.fromkeys(topics, 0)

@@ -142,10 +142,36 @@ def test_the_file_is_rosbag2s(tmp_path: Path) -> None:
         for c in bag.connections:
             (qos,) = c.ext.offered_qos_profiles  # type: ignore[attr-defined]
             assert qos.depth == 10 and qos.reliability.name == "RELIABLE"
+            assert qos.durability.name == "VOLATILE" and qos.history.name == "KEEP_LAST"
         cmd_conn = [c for c in bag.connections if c.topic == CMD_VEL_TOPIC]
         _, ts, raw = next(bag.messages(connections=cmd_conn))
         twist = m.twist_from_msg(m.decode(raw, m.TWIST_STAMPED), m.TWIST_STAMPED)
         assert ts == T0_NS and twist == (0.1, 0.0)
+
+
+def test_what_rosbag2s_mcap_storage_reads(tmp_path: Path) -> None:
+    """rosbag2_storage_mcap's get_metadata: the statistics (message counts), each channel's
+    schema name as the type, ``offered_qos_profiles`` decoded at metadata version 2 (a bare
+    file), so as integers, the ``topic_type_hash``, and the ``rosbag2`` record's distro."""
+    from mcap.reader import make_reader
+    from ruamel.yaml import YAML
+
+    rec = _record(tmp_path / "run.mcap")
+    rec.queue.command(CmdVel(0, T0_NS, 0.1, 0.0, "op"))
+    rec.close()
+    with rec.path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == 1
+        for channel in summary.channels.values():
+            schema = summary.schemas[channel.schema_id]
+            assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+            assert channel.metadata["topic_type_hash"] == m.type_hash(schema.name)
+            (qos,) = YAML(typ="safe").load(channel.metadata["offered_qos_profiles"])
+            assert all(isinstance(qos[k], int) for k in ("reliability", "durability", "liveliness"))
+        (meta,) = list(reader.iter_metadata())
+        assert meta.name == "rosbag2" and meta.metadata == {"ROS_DISTRO": "jazzy"}
 
 
 def test_a_file_cut_short_is_read_to_its_last_flushed_chunk(tmp_path: Path) -> None:
