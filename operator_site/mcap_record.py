@@ -343,7 +343,6 @@ class McapRecord:
         self.truth, self.pose, self.estimate = q.truth, q.pose, q.estimate
         self.command, self.camera = q.command, q.camera
         self._failed = ""
-        self._closed = False
         self._summary: McapSummary | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._send, name="mcap-sender", daemon=True)
