@@ -16,13 +16,13 @@ Three runs in one invocation, so the ratios are measured under the same load:
   live comparison).
 
 Printed per run: the operator's CPU share over the measured window (its main
-process, and its renderer child), and the time from a pose's arrival (in the
-subscriber callback) to the estimate that includes it (p50, p99, from the
-operator's own metrics.json). Targets (2-core machine): at most 40 % of one
-core for the operator process, p99 at most 2 ms.
+process, and its children: the renderer and run.mcap's writer), and the time
+from a pose's arrival (in the subscriber callback) to the estimate that
+includes it (p50, p99, from the operator's own metrics.json). Targets (2-core
+machine): at most 40 % of one core for the operator process, p99 at most 2 ms.
 
 With ``--mcap``, instead: the target's case with ``run.mcap`` off and on
-(``[operator.record] mcap``), twice each, alternated, so that its cost is
+(``[operator.record] mcap``), three times each, alternated, so that its cost is
 measured under the same load.
 
     python benchmarks/operator.py [--duration-s 20] [--mcap]
@@ -234,10 +234,10 @@ def run_once(tmp: Path, run: str, duration_s: float, mcap: bool = True) -> dict[
 
 
 def compare_mcap(duration_s: float) -> int:
-    """The target's case with run.mcap off and on, alternated twice."""
+    """The target's case with run.mcap off and on, alternated three times."""
     rows: list[tuple[bool, dict[str, float]]] = []
     with tempfile.TemporaryDirectory() as d:
-        for mcap in (False, True, False, True):
+        for mcap in (False, True) * 3:
             rows.append((mcap, run_once(Path(d), "asekf", duration_s, mcap)))
     for mcap, r in rows:
         print(
@@ -255,7 +255,7 @@ def compare_mcap(duration_s: float) -> int:
     print(
         f"run.mcap costs the operator's process {mean('cpu_main_pct', True) - mean('cpu_main_pct', False):+.1f} % "
         f"of one core, its children {mean('cpu_children_pct', True) - mean('cpu_children_pct', False):+.1f} % "
-        f"(mean of 2 runs each, AS-EKF N=150 with the display and the views); period error p99 "
+        f"(mean of 3 runs each, AS-EKF N=150 with the display and the views); period error p99 "
         f"{mean('period_error_p99_ms', False):.2f} ms off, {mean('period_error_p99_ms', True):.2f} ms on"
     )
     out = Path(__file__).parent / "results" / "operator_mcap.json"
@@ -276,7 +276,7 @@ def main() -> int:
     base = results["baseline"]
     for name, r in results.items():
         print(
-            f"{name:>10}: CPU main {r['cpu_main_pct']:.1f} % + renderer "
+            f"{name:>10}: CPU main {r['cpu_main_pct']:.1f} % + children (renderer, run.mcap) "
             f"{r['cpu_children_pct']:.1f} % of one core; pose->estimate latency "
             f"p50 {r['latency_p50_ms']:.3f} ms, p99 {r['latency_p99_ms']:.3f} ms; "
             f"deadline misses {r['deadline_misses']}, ticks caught up {r['ticks_caught_up']}; "
