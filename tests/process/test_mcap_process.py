@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -130,8 +131,9 @@ def test_a_run_writes_run_mcap_beside_its_rrd(
     )
     assert seen[CAMERA_TOPIC] == (m.IMAGE, counts[CAMERA_TOPIC])
 
-    # rerun's own MCAP support: the converted recording holds every topic, the poses as
-    # rerun's transforms with the recorded values.
+    # rerun's own MCAP support: the converted recording holds every topic, the
+    # PoseStamped topics as rerun's transforms, the image as an image, the estimates and
+    # the commands as their ROS 2 reflection (the message's fields), with the recorded values.
     rrd = tmp_path / "from_mcap.rrd"
     conv = subprocess.run(
         [_rerun(), "mcap", "convert", str(path), "-o", str(rrd)],
@@ -142,25 +144,30 @@ def test_a_run_writes_run_mcap_beside_its_rrd(
     assert conv.returncode == 0, conv.stderr
     from rerun.chunk import RrdReader
 
+    data_columns = {
+        "InstancePoses3D:translations",
+        "Image:buffer",
+        "geometry_msgs.msg.PoseWithCovarianceStamped:message",
+        "geometry_msgs.msg.TwistStamped:message",
+    }
     rows: dict[str, int] = {}
-    first_truth_xy = None
+    first: dict[str, Any] = {}
     for chunk in RrdReader(rrd).stream():
         batch = chunk.to_record_batch()
-        if "InstancePoses3D:translations" in batch.schema.names or "Image:buffer" in (
-            batch.schema.names
-        ):
+        for column in data_columns & set(batch.schema.names):
             rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
-        if (
-            chunk.entity_path == TRUTH_TOPIC
-            and "InstancePoses3D:translations" in (batch.schema.names)
-            and first_truth_xy is None
-        ):
-            first_truth_xy = batch.column("InstancePoses3D:translations").to_pylist()[0][0][:2]
-        rows.setdefault(chunk.entity_path, 0)
-    assert TOPICS <= set(rows), sorted(rows)
-    assert rows[TRUTH_TOPIC] == counts[TRUTH_TOPIC] and rows[CAMERA_TOPIC] == counts[CAMERA_TOPIC]
-    assert first_truth_xy is not None
-    np.testing.assert_allclose(first_truth_xy, truth[0][1:3], atol=1e-6)
+            first.setdefault(chunk.entity_path, batch.column(column).to_pylist()[0][0])
+    assert rows == counts, (rows, counts)
+    np.testing.assert_allclose(first[TRUTH_TOPIC][:2], truth[0][1:3], atol=1e-6)
+    reflected = first[estimate_topic("asekf")]
+    t0, x0, y0, _, cov0 = m.pose_from_msg(
+        by[estimate_topic("asekf")][0][1], m.POSE_WITH_COVARIANCE_STAMPED
+    )
+    assert reflected["pose"]["pose"]["position"]["x"] == x0
+    assert reflected["pose"]["pose"]["position"]["y"] == y0
+    assert cov0 is not None and reflected["pose"]["covariance"][35] == cov0[2, 2]
+    stamp = reflected["header"]["stamp"]
+    assert stamp["sec"] * 1_000_000_000 + stamp["nanosec"] == t0
 
 
 def _writer_pid(operator_pid: int) -> int:

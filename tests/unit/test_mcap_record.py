@@ -140,7 +140,7 @@ def test_the_file_is_rosbag2s(tmp_path: Path) -> None:
         assert found[estimate_topic("asekf")] == (m.POSE_WITH_COVARIANCE_STAMPED, 0)
         assert found[CAMERA_TOPIC] == (m.IMAGE, 0)
         for c in bag.connections:
-            (qos,) = c.ext.offered_qos_profiles  # type: ignore[attr-defined]
+            (qos,) = c.ext.offered_qos_profiles  # type: ignore[union-attr]
             assert qos.depth == 10 and qos.reliability.name == "RELIABLE"
             assert qos.durability.name == "VOLATILE" and qos.history.name == "KEEP_LAST"
         cmd_conn = [c for c in bag.connections if c.topic == CMD_VEL_TOPIC]
