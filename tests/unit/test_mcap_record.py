@@ -174,6 +174,44 @@ def test_what_rosbag2s_mcap_storage_reads(tmp_path: Path) -> None:
         assert meta.name == "rosbag2" and meta.metadata == {"ROS_DISTRO": "jazzy"}
 
 
+def test_foxglove_s_decoder_reads_every_message_from_the_schema_text(tmp_path: Path) -> None:
+    """mcap-ros2-support (Foxglove's ROS 2 decoder for MCAP) knows no types of its own: it
+    parses each schema's ros2msg text, as Foxglove does, and must find what rosbags wrote."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    rec = _record(tmp_path / "run.mcap")
+    rgb = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
+    rec.queue.truth([Pose(0, T0_NS, 0, 1.5, -2.5, 0.25)])
+    rec.queue.pose(Pose(0, T0_NS, 0, 1.5, -2.5, 0.25), T0_NS + 1)
+    rec.queue.estimate("asekf", T0_NS, T0_NS, np.array([1.0, 2.0, 0.5]), np.diag([1.0, 2.0, 3.0]))
+    rec.queue.command(CmdVel(0, T0_NS, 0.3, -0.4, "op"))
+    rec.queue.camera(CameraFrame(0, T0_NS, 0, 5, 4, rgb.tobytes()), T0_NS)
+    rec.close()
+    with rec.path.open("rb") as f:
+        decoded = {
+            channel.topic: msg
+            for _, channel, _, msg in make_reader(
+                f, decoder_factories=[DecoderFactory()]
+            ).iter_decoded_messages()
+        }
+    assert set(decoded) == {TRUTH_TOPIC, POSE_TOPIC, estimate_topic("asekf"), CMD_VEL_TOPIC,
+                            CAMERA_TOPIC}  # fmt: skip
+    truth = decoded[TRUTH_TOPIC]
+    assert (truth.header.stamp.sec, truth.header.stamp.nanosec) == divmod(T0_NS, 10**9)
+    assert (truth.pose.position.x, truth.pose.position.y) == (1.5, -2.5)
+    assert truth.pose.orientation.z == pytest.approx(math.sin(0.125))
+    est = decoded[estimate_topic("asekf")]
+    assert est.header.frame_id == "map" and list(est.pose.covariance)[35] == 3.0
+    assert list(est.pose.covariance)[7] == 2.0 and est.pose.pose.position.x == 1.0
+    cmd = decoded[CMD_VEL_TOPIC]
+    assert (cmd.twist.linear.x, cmd.twist.angular.z) == (0.3, -0.4)
+    assert cmd.header.frame_id == "base_link"
+    img = decoded[CAMERA_TOPIC]
+    assert (img.height, img.width, img.encoding, img.step) == (4, 5, "rgb8", 15)
+    assert bytes(img.data) == rgb.tobytes()
+
+
 def test_a_file_cut_short_is_read_to_its_last_flushed_chunk(tmp_path: Path) -> None:
     """The bytes on disk while the file is being written, as a writer killed with its
     operator (a power loss) leaves them: no summary, every flushed chunk readable."""
