@@ -174,9 +174,10 @@ def test_what_rosbag2s_mcap_storage_reads(tmp_path: Path) -> None:
         assert meta.name == "rosbag2" and meta.metadata == {"ROS_DISTRO": "jazzy"}
 
 
-def test_foxglove_s_decoder_reads_every_message_from_the_schema_text(tmp_path: Path) -> None:
-    """mcap-ros2-support (Foxglove's ROS 2 decoder for MCAP) knows no types of its own: it
-    parses each schema's ros2msg text, as Foxglove does, and must find what rosbags wrote."""
+def test_foxglove_s_python_decoder_reads_every_message_from_the_schema_text(tmp_path: Path) -> None:
+    """mcap-ros2-support (the Python ROS 2 decoder of Foxglove's foxglove/mcap repository)
+    knows no types of its own: it parses each schema's ros2msg text, the format Foxglove
+    reads, and must find what rosbags wrote."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
