@@ -237,7 +237,9 @@ def compare_mcap(duration_s: float) -> int:
     """The target's case with run.mcap off and on, alternated three times."""
     rows: list[tuple[bool, dict[str, float]]] = []
     with tempfile.TemporaryDirectory() as d:
-        for mcap in (False, True) * 3:
+        # Off first, then on first, then off first: a drift of the machine's load
+        # over the runs falls on both.
+        for mcap in (False, True, True, False, False, True):
             rows.append((mcap, run_once(Path(d), "asekf", duration_s, mcap)))
     for mcap, r in rows:
         print(
