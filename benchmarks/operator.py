@@ -16,12 +16,16 @@ Three runs in one invocation, so the ratios are measured under the same load:
   live comparison).
 
 Printed per run: the operator's CPU share over the measured window (its main
-process, and its renderer child), and the time from a pose's arrival (in the
-subscriber callback) to the estimate that includes it (p50, p99, from the
-operator's own metrics.json). Targets (2-core machine): at most 40 % of one
-core for the operator process, p99 at most 2 ms.
+process, and its children: the renderer and run.mcap's writer), and the time
+from a pose's arrival (in the subscriber callback) to the estimate that
+includes it (p50, p99, from the operator's own metrics.json). Targets (2-core
+machine): at most 40 % of one core for the operator process, p99 at most 2 ms.
 
-    python benchmarks/operator.py [--duration-s 20]
+With ``--mcap``, instead: the target's case with ``run.mcap`` off and on
+(``[operator.record] mcap``), three times each, alternated, so that its cost is
+measured under the same load.
+
+    python benchmarks/operator.py [--duration-s 20] [--mcap]
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import signal
 import subprocess
 import sys
@@ -142,7 +147,7 @@ RUNS = {
 }
 
 
-def _config(tmp: Path, endpoint: str, run: str, duration_s: float) -> Path:
+def _config(tmp: Path, endpoint: str, run: str, duration_s: float, mcap: bool = True) -> Path:
     legs = max(1, math.ceil(duration_s / 10.0) + 1)
     names, views = RUNS[run]
     text = f"""
@@ -160,6 +165,8 @@ view_rate_hz = {10.0 if views else 0.0}
 view_error_rate_hz = {2.0 if views else 0.0}
 [operator.raster]
 legs = {legs}
+[operator.record]
+mcap = {json.dumps(mcap)}
 [estimator]
 run = {json.dumps(names)}
 horizon_steps = 150
@@ -177,10 +184,10 @@ def _listen(endpoint: str) -> zenoh.Session:
     return zenoh.open(conf)
 
 
-def run_once(tmp: Path, run: str, duration_s: float) -> dict[str, float]:
+def run_once(tmp: Path, run: str, duration_s: float, mcap: bool = True) -> dict[str, float]:
     """One operator run against the fake robot; its CPU share and latency."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = _config(tmp, endpoint, run, duration_s)
+    cfg = _config(tmp, endpoint, run, duration_s, mcap)
     session = _listen(endpoint)
     robot = FakeRobot(session, Keys("tp", "robot1"))
     proc = subprocess.Popen(
@@ -209,6 +216,7 @@ def run_once(tmp: Path, run: str, duration_s: float) -> dict[str, float]:
         raise SystemExit(f"tp-operator exited with {proc.returncode}:\n{err}")
     run_dir = next((tmp / ("runs-" + run)).iterdir())
     metrics = json.loads((run_dir / "metrics.json").read_text())
+    shutil.rmtree(tmp / ("runs-" + run))  # the next run of the same case starts afresh
     lat = metrics["pose_to_estimate_latency_ms"]
     children = sum(cpu1[p] - cpu0[p] for p in pids[1:])
     return {
@@ -220,19 +228,57 @@ def run_once(tmp: Path, run: str, duration_s: float) -> dict[str, float]:
         "ticks_caught_up": metrics["loop"]["ticks_caught_up"],
         "period_error_p99_ms": metrics["loop"]["period_error_p99_ms"],
         "asekf_rmse_mm": metrics["metrics"].get("asekf", {}).get("rmse_mm", math.nan),
+        "mcap_messages": sum(metrics.get("mcap", {}).get("messages", {}).values()),
+        "mcap_dropped": metrics.get("mcap", {}).get("dropped_queue_full", 0),
     }
+
+
+def compare_mcap(duration_s: float) -> int:
+    """The target's case with run.mcap off and on, alternated three times."""
+    rows: list[tuple[bool, dict[str, float]]] = []
+    with tempfile.TemporaryDirectory() as d:
+        # Off first, then on first, then off first: a drift of the machine's load
+        # over the runs falls on both.
+        for mcap in (False, True, True, False, False, True):
+            rows.append((mcap, run_once(Path(d), "asekf", duration_s, mcap)))
+    for mcap, r in rows:
+        print(
+            f"run.mcap {'on ' if mcap else 'off'}: CPU main {r['cpu_main_pct']:.1f} % of one core "
+            f"+ children (renderer, run.mcap writer) {r['cpu_children_pct']:.1f} %; "
+            f"pose->estimate latency p50 {r['latency_p50_ms']:.3f} ms, p99 {r['latency_p99_ms']:.3f} ms; "
+            f"period error p99 {r['period_error_p99_ms']:.2f} ms; ticks caught up {r['ticks_caught_up']}; "
+            f"{r['mcap_messages']} messages recorded, {r['mcap_dropped']} dropped"
+        )
+
+    def mean(key: str, on: bool) -> float:
+        vals = [r[key] for mcap, r in rows if mcap == on]
+        return sum(vals) / len(vals)
+
+    print(
+        f"run.mcap costs the operator's process {mean('cpu_main_pct', True) - mean('cpu_main_pct', False):+.1f} % "
+        f"of one core, its children {mean('cpu_children_pct', True) - mean('cpu_children_pct', False):+.1f} % "
+        f"(mean of 3 runs each, AS-EKF N=150 with the display and the views); period error p99 "
+        f"{mean('period_error_p99_ms', False):.2f} ms off, {mean('period_error_p99_ms', True):.2f} ms on"
+    )
+    out = Path(__file__).parent / "results" / "operator_mcap.json"
+    out.parent.mkdir(exist_ok=True)
+    out.write_text(json.dumps([{"mcap": mcap, **r} for mcap, r in rows], indent=2))
+    return 0
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration-s", type=float, default=20.0)
+    parser.add_argument("--mcap", action="store_true", help="run.mcap's cost: off and on")
     args = parser.parse_args()
+    if args.mcap:
+        return compare_mcap(args.duration_s)
     with tempfile.TemporaryDirectory() as d:
         results = {run: run_once(Path(d), run, args.duration_s) for run in RUNS}
     base = results["baseline"]
     for name, r in results.items():
         print(
-            f"{name:>10}: CPU main {r['cpu_main_pct']:.1f} % + renderer "
+            f"{name:>10}: CPU main {r['cpu_main_pct']:.1f} % + children (renderer, run.mcap) "
             f"{r['cpu_children_pct']:.1f} % of one core; pose->estimate latency "
             f"p50 {r['latency_p50_ms']:.3f} ms, p99 {r['latency_p99_ms']:.3f} ms; "
             f"deadline misses {r['deadline_misses']}, ticks caught up {r['ticks_caught_up']}; "

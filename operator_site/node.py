@@ -45,12 +45,14 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
 from operator_site.display import Display
 from operator_site.loop import SAMPLES_KEPT, Arrival, OperatorLoop, TickInput, TickOutput
+from operator_site.mcap_record import FILE_NAME as MCAP_FILE_NAME
+from operator_site.mcap_record import Frames, McapRecord
 from operator_site.metrics import format_table
 from operator_site.report import evaluate, percentiles, task_summary
 from operator_site.sources import CommandSource, EStopHold, WebSource, make_source
@@ -96,6 +98,8 @@ class RunResult:
     metrics_path: Path
     metrics: dict[str, dict[str, float]]
     summary: dict[str, object]
+    #: The run as ROS 2 messages (``[operator.record] mcap``), if written.
+    mcap_path: Path | None = None
 
 
 class Inbox:
@@ -120,6 +124,10 @@ class Inbox:
         except WireError as exc:
             self._bad.drop("pose", exc.reason)
             return
+        self.add_pose(pose, arrived)
+
+    def add_pose(self, pose: Pose, arrived: int) -> None:
+        """Keep a decoded pose that arrived at ``arrived`` (wall clock, ns)."""
         with self._lock:
             self.poses.append(Arrival(pose, arrived))
             self.received["pose"] += 1
@@ -134,6 +142,10 @@ class Inbox:
         except WireError as exc:
             self._bad.drop("truth", exc.reason)
             return
+        self.add_truth(batch)
+
+    def add_truth(self, batch: Sequence[Pose]) -> None:
+        """Keep decoded truth poses."""
         with self._lock:
             self.truth.extend(batch)
             self.received["truth"] += len(batch)
@@ -145,6 +157,10 @@ class Inbox:
         except WireError as exc:
             self._bad.drop("camera", exc.reason)
             return
+        self.add_frame(frame)
+
+    def add_frame(self, frame: CameraFrame) -> None:
+        """Keep a decoded camera frame if it is the newest."""
         with self._lock:
             self.received["camera"] += 1
             if self.frame is None or frame.stamp_ns > self.frame.stamp_ns:
@@ -237,6 +253,11 @@ def run_operator(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> int
             flush=True,
         )
     print(f"recording: {result.rrd_path}  (open it with: rerun {result.rrd_path})", flush=True)
+    if result.mcap_path is not None:
+        print(
+            f"ros 2 bag: {result.mcap_path}  (Foxglove, ros2 bag info, rerun mcap convert)",
+            flush=True,
+        )
     print(f"metrics:   {result.metrics_path}", flush=True)
     return 0
 
@@ -251,15 +272,18 @@ class _Station:
         run_dir: Path,
         inbox: Inbox,
         presence: RobotPresence,
-        cmd_pub: zenoh.Publisher,
+        put_cmd: Callable[[CmdVel], None],
         display: Display,
         views: Views | None,
         bad: BadMessages,
         command_rate_hz: float,
         console: ConsoleServer | None = None,
         web: WebSource | None = None,
+        record: McapRecord | None = None,
     ) -> None:
         self.run_dir = run_dir
+        #: ``run.mcap``'s writer: it is handed what arrived and what was sent.
+        self.record = record
         self.console = console
         #: The web source, whose changes are sent at once.
         self.web = web
@@ -268,7 +292,7 @@ class _Station:
         self.display = display
         self.views = views
         self.bad = bad
-        self._cmd_pub = cmd_pub
+        self._put_cmd = put_cmd
         self.latencies_ns: deque[int] = deque(maxlen=SAMPLES_KEPT)
         #: The commands' period: the loop's own.
         self.timing = RateLoop(command_rate_hz)
@@ -296,6 +320,8 @@ class _Station:
         out = loop.advance(inputs, now_ns)
         done = time.time_ns()
         self.latencies_ns.extend(done - a.arrived_ns for a in arrived)
+        if self.record is not None:
+            self._record(loop, inputs, out, done)
         if out.commands:
             self.send(out.commands)
             if not out.prompt:  # the loop's period is the command clock's
@@ -310,10 +336,27 @@ class _Station:
         self._last_wake_ns = now_ns
         return out
 
+    def _record(self, loop: OperatorLoop, inputs: TickInput, out: TickOutput, now_ns: int) -> None:
+        """Hand ``run.mcap`` what arrived in this wake-up and, with a display frame, each
+        estimator's pose for the newest tick (what the frame draws)."""
+        record = self.record
+        assert record is not None
+        record.truth(inputs.truth)
+        for a in inputs.poses:
+            record.pose(a.pose, a.arrived_ns)
+        if inputs.frame is not None:
+            record.camera(inputs.frame, now_ns)
+        if out.frame is not None:
+            stamp_ns = loop.due_ns(max(0, loop.ticks - 1))
+            for name, est in loop.estimators.items():
+                record.estimate(name, stamp_ns, now_ns, est.x, est.P)
+
     def send(self, commands: Sequence[CmdVel]) -> None:
-        """Publish ``commands``."""
+        """Publish ``commands`` (and record them)."""
         for c in commands:
-            self._cmd_pub.put(encode_cmd_vel(c))
+            self._put_cmd(c)
+            if self.record is not None:
+                self.record.command(c)
 
     def draw(self, out: TickOutput) -> None:
         """Log what a wake-up draws: at most one image, and one piece of a frame
@@ -401,28 +444,16 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
     source: CommandSource | None = None
     views: Views | None = None
     console: ConsoleServer | None = None
+    record: McapRecord | None = None
     sender = _sender()
     try:
         if op.console:
             console = _start_console(cfg, session, keys, sender, bad)
-        subs = [
-            session.declare_subscriber(keys.inp(OPERATOR, "pose"), inbox.on_pose),
-            session.declare_subscriber(keys.truth, inbox.on_truth),
-            session.declare_subscriber(keys.inp(OPERATOR, "camera"), inbox.on_camera),
-            session.liveliness().declare_subscriber(
-                keys.remote_alive, presence.on_token, history=True
-            ),
-        ]
-        cmd_pub = session.declare_publisher(
-            keys.out(OPERATOR, "cmd_vel"),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            priority=zenoh.Priority.REAL_TIME,
-            express=True,
-        )
+        put_cmd, pose_key, subs, close_wire = _wire(cfg, session, keys, inbox, presence, bad)
         if console is not None:
             stats = _robot_stats(console, bad)
             subs.append(session.declare_subscriber(keys.inp(OPERATOR, "stats"), stats))
-        first = _first_pose(inbox, stop, keys.inp(OPERATOR, "pose"), op.wait_for_robot_s)
+        first = _first_pose(inbox, stop, pose_key, op.wait_for_robot_s)
         if first is None:
             return None
         source = make_source(op, cfg.robot, op.command_dt_s)
@@ -437,6 +468,15 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             views = Views(cfg)
         run_dir = _new_run_dir(Path(op.out_dir))
         display = Display(run_dir / "operator.rrd", cfg.robot, cfg.remote.room, viewer)
+        if op.record.mcap:
+            ros2 = cfg.ros2
+            record = McapRecord.open(
+                run_dir / MCAP_FILE_NAME,
+                loop.track_names,
+                Frames(ros2.world_frame, ros2.base_frame, ros2.camera_frame),
+                pose_period_s=1.0 / op.display_rate_hz,
+                flush_period_s=op.record.mcap_flush_period_s,
+            )
         if display.viewer_url:
             print(f"tp-operator: web viewer at {display.viewer_url}", flush=True)
             if console is not None:
@@ -444,8 +484,8 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         if views is not None and not views.wait_started(VIEWS_START_TIMEOUT_S):
             log.warning("views: the renderer is not up; no predicted view until it is")
         station = _Station(
-            run_dir, inbox, presence, cmd_pub, display, views, bad, 1.0 / op.command_dt_s, console,
-            web,
+            run_dir, inbox, presence, put_cmd, display, views, bad, 1.0 / op.command_dt_s, console,
+            web, record,
         )  # fmt: skip
         # Poses that arrived while the run was set up are older than its start:
         # counted as received, not fused.
@@ -463,6 +503,7 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         station.send(loop.halt(time.time_ns()))
         for sub in subs:
             sub.undeclare()
+        close_wire()
         display.close(loop.ticks * loop.dt_s)
         log.info(
             "loop: commands %s; %d wake-ups; %d ticks caught up, %d commands skipped",
@@ -472,6 +513,8 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
             log.info("stopped by %s after %d ticks", stop.signal_name or "request", loop.ticks)
         return _finish(loop, station)
     finally:
+        if record is not None:  # a run ended by an exception still finishes its file
+            record.close()
         if console is not None:
             console.close()
         if source is not None:
@@ -479,6 +522,41 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         if views is not None:
             views.close()
         session.close()
+
+
+def _wire(
+    cfg: RunConfig,
+    session: zenoh.Session,
+    keys: Keys,
+    inbox: Inbox,
+    presence: RobotPresence,
+    bad: BadMessages,
+) -> tuple[Callable[[CmdVel], None], str, list[Any], Callable[[], None]]:
+    """Where commands go and poses, truth and frames come from: the native keys, or
+    (``[operator] interface = "ros2"``) the ROS 2 node's topics. What sends a command,
+    the key the poses arrive on (for the log), the subscribers, and what closes the rest."""
+    if cfg.operator.interface == "ros2":
+        from operator_site.ros2 import RosOperator  # ROS types load only when used
+
+        ros = RosOperator(session, cfg, inbox, presence, bad)
+        return ros.put_cmd, ros.pose_key, [], ros.close
+    subs: list[Any] = [
+        session.declare_subscriber(keys.inp(OPERATOR, "pose"), inbox.on_pose),
+        session.declare_subscriber(keys.truth, inbox.on_truth),
+        session.declare_subscriber(keys.inp(OPERATOR, "camera"), inbox.on_camera),
+        session.liveliness().declare_subscriber(keys.remote_alive, presence.on_token, history=True),
+    ]
+    cmd_pub = session.declare_publisher(
+        keys.out(OPERATOR, "cmd_vel"),
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+    )
+
+    def put_cmd(c: CmdVel) -> None:
+        cmd_pub.put(encode_cmd_vel(c))
+
+    return put_cmd, keys.inp(OPERATOR, "pose"), subs, cmd_pub.undeclare
 
 
 def _first_pose(inbox: Inbox, stop: StopFlag, key: str, wait_s: float) -> Arrival | None:
@@ -562,6 +640,12 @@ def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
     task = task_summary(loop)
     if task is not None:
         summary["task"] = task
+    record = station.record
+    if record is not None:
+        summary["mcap"] = record.close()
     metrics_path = station.run_dir / "metrics.json"
     _write_atomic(metrics_path, jsonio.dumps(summary, indent=2))
-    return RunResult(station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary)
+    return RunResult(
+        station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary,
+        record.path if record is not None else None,
+    )  # fmt: skip
