@@ -93,11 +93,11 @@ RESULTS = Path(__file__).resolve().parent / "results" / "system.json"
 
 
 def _role(cmdline: list[str], parent_role: str | None) -> str | None:
-    """Which part of the run a process is: a child of a site is its renderer;
-    else from its command line."""
-    if parent_role in ("remote", "operator"):
-        return f"{parent_role} renderer"
+    """Which part of the run a process is: a child of a site is its renderer
+    (or the operator's run.mcap writer); else from its command line."""
     joined = " ".join(cmdline)
+    if parent_role in ("remote", "operator"):
+        return f"{parent_role} {'recorder' if 'mcap_record' in joined else 'renderer'}"
     for module, role in (
         ("channel", "channel"),
         ("remote_site", "remote"),
