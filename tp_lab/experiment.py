@@ -845,22 +845,30 @@ def run_experiment(
         (tmp / "results.json").write_text(jsonio.dumps(report, indent=2, sort_keys=True) + "\n")
         write_csv(tmp / "results.csv", exp, results)
         write_sweep_figure(tmp, exp, results)
-        for p in tmp.glob("live-*"):
-            if p.is_dir():
-                shutil.rmtree(p)
-            else:
-                p.unlink()
-        if out.exists():  # --force: replace only now that the new results are complete
-            old = out.with_name(out.name + ".old")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        _commit(tmp, out)
         return report
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _commit(tmp: Path, out: Path) -> None:
+    """Make the finished results in ``tmp`` the output directory ``out``: the live
+    runs' scratch directories are removed first, and an existing ``out`` (``--force``)
+    is replaced only now that the new results are complete, so an interrupted run
+    never leaves earlier results half overwritten."""
+    for p in tmp.glob("live-*"):
+        if p.is_dir():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+    if out.exists():
+        old = out.with_name(out.name + ".old")
+        os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
 
 
 # -- the task study ----------------------------------------------------------------------
@@ -1083,18 +1091,7 @@ def run_task_experiment(
                     for seed, r in enumerate(per_seed[sc.name][d]):
                         w.writerow([sc.name, d, seed, *(r.get(m) for m in TASK_COLUMNS)])
         write_task_figure(tmp, exp, results)
-        for p in tmp.glob("live-*"):
-            if p.is_dir():
-                shutil.rmtree(p)
-            else:
-                p.unlink()
-        if out.exists():
-            old = out.with_name(out.name + ".old")
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        _commit(tmp, out)
         return report
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
