@@ -164,36 +164,66 @@ def read_task(path: Path) -> Task:
 
 # -- geometry ------------------------------------------------------------------------
 
+#: How far (m) the footprint may sink into an obstacle before the contact
+#: response refuses a step (:class:`RoomContact`): a robot held at an obstacle
+#: rests touching it, as contacts in a physics engine rest at a small
+#: penetration, so the contact is seen (and counted) by :func:`contacts`; a
+#: millimetre is a step at the top speed at 500 Hz.
+CONTACT_SKIN_M = 0.001
+
+
+def _rect_depth(
+    c: np.ndarray, yaw: np.ndarray, half: tuple[float, float],
+    bc: np.ndarray, byaw: np.ndarray | float, bhalf: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """Penetration depth (m) of rectangles (centres ``c`` (k, 2), headings ``yaw``
+    (k,), half sizes ``half``) into rectangles ``bc`` (2,) or (k, 2), ``byaw``
+    (scalar or (k,)), ``bhalf`` (2,) or (k, 2): the least overlap over the four
+    edge normals of the separating axis test, (k,). At least 0 where they
+    overlap or touch, negative where an axis separates them."""
+    bc, bhalf = np.asarray(bc, dtype=float), np.asarray(bhalf, dtype=float)
+    dx, dy = bc[..., 0] - c[:, 0], bc[..., 1] - c[:, 1]
+    ca, sa = np.cos(yaw), np.sin(yaw)
+    cb, sb = np.cos(byaw), np.sin(byaw)
+    # The axes' dot products: a0.b0 = a1.b1 = cos(yaw - byaw), a0.b1 = -a1.b0 = sin.
+    C, S = np.abs(ca * cb + sa * sb), np.abs(sa * cb - ca * sb)
+    hx, hy, bx, by = half[0], half[1], bhalf[..., 0], bhalf[..., 1]
+    # On each axis: the two half widths projected, less the centres' distance.
+    depth = hx + bx * C + by * S - np.abs(dx * ca + dy * sa)  # the robot's axes
+    depth = np.minimum(depth, hy + bx * S + by * C - np.abs(-dx * sa + dy * ca))
+    depth = np.minimum(depth, bx + hx * C + hy * S - np.abs(dx * cb + dy * sb))  # the box's
+    return np.minimum(depth, by + hx * S + hy * C - np.abs(-dx * sb + dy * cb))
+
+
+def _disc_depth(
+    c: np.ndarray, yaw: np.ndarray, half: tuple[float, float],
+    pc: np.ndarray, radius: np.ndarray | float,
+) -> np.ndarray:  # fmt: skip
+    """Penetration depth (m) of rectangles (as :func:`_rect_depth`) and discs at
+    ``pc`` (k, 2) of ``radius`` (scalar or (k,)), (k,): the radius less the
+    distance from the rectangle, more the deeper the disc's centre is inside it."""
+    d = pc - c
+    ca, sa = np.cos(yaw), np.sin(yaw)
+    lx, ly = ca * d[:, 0] + sa * d[:, 1], -sa * d[:, 0] + ca * d[:, 1]
+    qx, qy = lx - np.clip(lx, -half[0], half[0]), ly - np.clip(ly, -half[1], half[1])
+    inside = np.minimum(half[0] - np.abs(lx), half[1] - np.abs(ly))
+    return radius + np.where((qx == 0) & (qy == 0), inside, -np.hypot(qx, qy))
+
 
 def _rect_overlap(
     c: np.ndarray, yaw: np.ndarray, half: tuple[float, float],
     bc: np.ndarray, byaw: float, bhalf: tuple[float, float],
 ) -> np.ndarray:  # fmt: skip
-    """Whether rectangles (centres ``c`` (k, 2), headings ``yaw`` (k,), half sizes
-    ``half``) overlap the fixed rectangle ``bc``, ``byaw``, ``bhalf``: the
-    separating axis test on the four edge normals, (k,) booleans."""
-    ca, sa = np.cos(yaw), np.sin(yaw)
-    a = (np.stack([ca, sa], axis=1), np.stack([-sa, ca], axis=1))  # robot axes (k, 2)
-    cb, sb = math.cos(byaw), math.sin(byaw)
-    b = (np.array([cb, sb]), np.array([-sb, cb]))
-    d = bc[None, :] - c
-    ok = np.ones(len(c), dtype=bool)
-    for axis in (a[0], a[1], np.broadcast_to(b[0], c.shape), np.broadcast_to(b[1], c.shape)):
-        pr = half[0] * np.abs(np.sum(a[0] * axis, 1)) + half[1] * np.abs(np.sum(a[1] * axis, 1))
-        pb = bhalf[0] * np.abs(axis @ b[0]) + bhalf[1] * np.abs(axis @ b[1])
-        ok &= np.abs(np.sum(d * axis, 1)) <= pr + pb
-    return ok
+    """Whether rectangles (as :func:`_rect_depth`) overlap or touch the fixed
+    rectangle ``bc``, ``byaw``, ``bhalf``, (k,) booleans."""
+    return _rect_depth(c, yaw, half, bc, byaw, np.asarray(bhalf)) >= 0.0
 
 
 def _disc_overlap(
     c: np.ndarray, yaw: np.ndarray, half: tuple[float, float], pc: np.ndarray, radius: float
 ) -> np.ndarray:
-    """Whether rectangles (as :func:`_rect_overlap`) touch discs at ``pc`` (k, 2)."""
-    d = pc - c
-    ca, sa = np.cos(yaw), np.sin(yaw)
-    lx, ly = ca * d[:, 0] + sa * d[:, 1], -sa * d[:, 0] + ca * d[:, 1]
-    qx, qy = lx - np.clip(lx, -half[0], half[0]), ly - np.clip(ly, -half[1], half[1])
-    return np.hypot(qx, qy) <= radius
+    """Whether rectangles (as :func:`_rect_depth`) touch discs at ``pc`` (k, 2)."""
+    return _disc_depth(c, yaw, half, pc, radius) >= 0.0
 
 
 def _walls(room: RoomConfig) -> list[tuple[str, np.ndarray, tuple[float, float]]]:
@@ -236,6 +266,86 @@ def contacts(
         if hit.any():
             out[person.name] = hit
     return out
+
+
+class RoomContact:
+    """The contact response of a robot without a physics engine (the offline
+    plant's, :class:`~tp_common.model.plant.Plant`): which of its steps the room
+    lets it take.
+
+    A step from pose ``x_from`` to ``x_to`` is refused when it would make the
+    footprint penetrate an obstacle (a box, a wall, a walking person where its
+    script puts it at the step's end) deeper than it already is and deeper than
+    :data:`CONTACT_SKIN_M`. Any other step is allowed: backing out, turning
+    away, moving along while touching without sinking in. A person who walks
+    into a robot at rest is not pushed away by it (nor it by them); the robot
+    may then move only so as not to sink deeper.
+
+    The geometry is :func:`contacts`' (the footprint's rectangle, the boxes' and
+    walls' rectangles, the people's discs), so what stops the robot is what the
+    task metrics count as a contact.
+
+    Parameters
+    ----------
+    room, robot : the room (its boxes, walls and people) and the footprint.
+    """
+
+    def __init__(self, room: RoomConfig, robot: RobotConfig) -> None:
+        from tp_common.model.room import ScriptedPath
+
+        self._half = (0.5 * robot.base_length_m, 0.5 * robot.base_width_m)
+        #: The footprint's circumscribed radius (m): the broad phase.
+        self._reach = math.hypot(*self._half)
+        rects = [(np.asarray(b.center_m[:2], dtype=float), b.yaw_rad,
+                  (0.5 * b.size_m[0], 0.5 * b.size_m[1])) for b in room.boxes]  # fmt: skip
+        rects += [(c, 0.0, h) for _, c, h in _walls(room)]
+        self._centre = np.array([r[0] for r in rects]).reshape(-1, 2)
+        self._yaw = np.array([r[1] for r in rects])
+        self._bhalf = np.array([r[2] for r in rects]).reshape(-1, 2)
+        # Axis-aligned bounds of each rectangle, grown by the footprint's reach
+        # and a centimetre: a pose outside all of them touches no rectangle.
+        c, s = np.abs(np.cos(self._yaw)), np.abs(np.sin(self._yaw))
+        ext = np.stack([c * self._bhalf[:, 0] + s * self._bhalf[:, 1],
+                        s * self._bhalf[:, 0] + c * self._bhalf[:, 1]], axis=1)  # fmt: skip
+        grow = ext + self._reach + 0.01
+        self._lo, self._hi = self._centre - grow, self._centre + grow
+        self._people = [
+            (ScriptedPath(p.path_m, p.speed_mps, loop=p.loop), p.radius_m) for p in room.people
+        ]
+
+    def allows(self, x_from: np.ndarray, x_to: np.ndarray, sim_t_s: float) -> bool:
+        """Whether the room lets the robot step from ``x_from`` to ``x_to`` (3,)
+        (m, m, rad), the step ending at simulation time ``sim_t_s`` (s)."""
+        return bool(self.allowed(x_from, np.asarray(x_to, dtype=float)[None, :], sim_t_s)[0])
+
+    def allowed(self, x_from: np.ndarray, x_to: np.ndarray, sim_t_s: float) -> np.ndarray:
+        """:meth:`allows` for several candidate ends ``x_to`` (k, 3) of a step
+        from ``x_from`` (3,): (k,) booleans."""
+        poses = np.vstack([np.asarray(x_from, dtype=float)[None, :], x_to])  # (1 + k, 3)
+        ok = np.ones(len(x_to), dtype=bool)
+        p = poses[:, :2]
+        near = np.flatnonzero(
+            ((p.max(0) >= self._lo) & (p.min(0) <= self._hi)).all(axis=1)
+            if len(self._centre)
+            else np.zeros(0, dtype=int)
+        )
+        if len(near):
+            # Every near rectangle against every pose at once: (n near, 1 + k).
+            n, m = len(near), len(poses)
+            depth = _rect_depth(
+                np.tile(p, (n, 1)), np.tile(poses[:, 2], n), self._half,
+                np.repeat(self._centre[near], m, axis=0), np.repeat(self._yaw[near], m),
+                np.repeat(self._bhalf[near], m, axis=0),
+            ).reshape(n, m)  # fmt: skip
+            bound = np.maximum(depth[:, :1], CONTACT_SKIN_M)
+            ok &= (depth[:, 1:] <= bound).all(axis=0)
+        for path, radius in self._people:
+            px, py = path.at(sim_t_s)
+            if math.hypot(px - poses[0, 0], py - poses[0, 1]) > self._reach + radius + 0.05:
+                continue  # a step is a millimetre or two: nowhere near this person
+            depth = _disc_depth(p, poses[:, 2], self._half, np.array([[px, py]]), radius)
+            ok &= depth[1:] <= max(float(depth[0]), CONTACT_SKIN_M)
+        return ok
 
 
 def distance_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
@@ -321,9 +431,11 @@ def task_metrics(
 
 
 __all__ = [
+    "CONTACT_SKIN_M",
     "REST_SPEED_MPS",
     "STOP_MIN_S",
     "TASK_METRICS",
+    "RoomContact",
     "Task",
     "contacts",
     "distance_to_polyline",

@@ -6,12 +6,15 @@ Nothing here is a second copy: the operator is the live operator's own loop
 compensation and displays), the command source the live one
 (:data:`~operator_site.sources.SOURCES`), the robot the plant the simulated
 robot's wheels run (:class:`~tp_common.model.plant.Plant`, the driver's limits
-included), the delays and losses the channel's models, and the metrics the one
-pure function (:func:`tp_common.task.task_metrics`). What is left out of the
-live run: physics (the plant passes through what it hits; a contact is counted
-from the footprint, as live), the robot's watchdog and stale-command check
-(commands stream at 50 Hz and are never older than the longest delay here),
-and the camera.
+included) and held back by what it hits (:class:`~tp_common.task.RoomContact`:
+a step that would sink its footprint into a box, a wall or a walking person
+is not taken, so a collision costs time as live), the delays and losses the
+channel's models, and the metrics the one pure function
+(:func:`tp_common.task.task_metrics`). What is left out of the live run:
+physics beyond that (no sliding along an obstacle, no bounce, people walk
+through a robot at rest rather than push it), the robot's watchdog and
+stale-command check (commands stream at 50 Hz and are never older than the
+longest delay here), and the camera.
 
 Time runs in ticks of ``1 / [remote] rate_hz`` (the operator's must be the
 same). The robot, at tick ``j``: applies the newest command (by ``seq``) that
@@ -40,7 +43,7 @@ from operator_site.loop import Arrival, OperatorLoop, TickInput
 from operator_site.sources import MoveAndWaitDriver, PursuitDriver, make_source
 from tp_common.config import RunConfig
 from tp_common.model.plant import Plant
-from tp_common.task import Task, read_task, task_metrics
+from tp_common.task import RoomContact, Task, read_task, task_metrics
 from tp_common.wire import CmdVel, Pose
 
 #: Wall-clock time (ns) of tick 0 offline: any time serves, the loop only
@@ -105,6 +108,7 @@ def run_task_offline(
     plant = Plant(
         cfg.robot, remote.plant_config, dt, np.random.default_rng(rng.integers(2**63)),
         wheel_diameter_ratio=remote.wheel_diameter_ratio, wheelbase_scale=remote.wheelbase_scale,
+        contact=RoomContact(remote.room, cfg.robot),
     )  # fmt: skip
     source = make_source(op, cfg.robot, op.command_dt_s)
     if not isinstance(source, PursuitDriver):

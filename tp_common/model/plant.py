@@ -19,13 +19,16 @@ into wheel speeds with the *nominal* kinematics. Then, in the robot:
 pybullet simulation turns its wheels at the speeds it gives, and physics (with
 the actual geometry of the URDF) does the rest. :class:`Plant` adds the planar
 kinematics of the actual geometry, for the offline lab, which has no physics
-engine. The ``ideal`` profile (no lag, nominal tyres, no disturbance) is the
+engine; given the room (a :class:`Contact`, the task's
+:class:`~tp_common.task.RoomContact`), it does not drive through what it hits.
+The ``ideal`` profile (no lag, nominal tyres, no disturbance) is the
 estimators' own model: the exact-model limit.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import numpy as np
 
@@ -43,6 +46,22 @@ INSTANT = PlantConfig(
     disturbance_curvature_per_m=0.0,
     disturbance_tau_s=1.0,
 )
+
+
+#: Fractions of a step tried, largest first, when the room refuses the whole
+#: step (the first, 1): the robot advances along its own arc up to the obstacle
+#: (to within an eighth of a step, an eighth of a millimetre at the top speed
+#: and 500 Hz) rather than stopping short of it.
+STEP_FRACTIONS = np.arange(8, 0, -1) / 8.0
+
+
+class Contact(Protocol):
+    """What the room lets the robot do (:class:`~tp_common.task.RoomContact`)."""
+
+    def allowed(self, x_from: np.ndarray, x_to: np.ndarray, sim_t_s: float) -> np.ndarray:
+        """Whether a step from ``x_from`` (3,) to each of ``x_to`` (k, 3), ending at
+        simulation time ``sim_t_s`` (s), may be taken: (k,) booleans."""
+        ...
 
 
 class WheelDrive:
@@ -130,6 +149,8 @@ class Plant:
     robot, plant, dt_s, rng : as :class:`WheelDrive`.
     wheel_diameter_ratio, wheelbase_scale : UMBMark's E_d and E_b.
     x0 : the start pose (3,) (m, m, rad).
+    contact : the room's contact response; ``None``: nothing stops the robot.
+        Time 0 of the room (where its people are) is the start pose's.
     """
 
     def __init__(
@@ -142,6 +163,7 @@ class Plant:
         wheel_diameter_ratio: float = 1.0,
         wheelbase_scale: float = 1.0,
         x0: np.ndarray | None = None,
+        contact: Contact | None = None,
     ) -> None:
         self.drive = WheelDrive(robot, plant, dt_s, rng)
         g = actual_geometry(
@@ -153,15 +175,55 @@ class Plant:
         self._rl, self._rr, self._track = g.left_radius_m, g.right_radius_m, g.track_width_m
         self._dt = dt_s
         self.x = np.zeros(3) if x0 is None else np.array(x0, dtype=float)
+        self._contact = contact
+        self._steps = 0
+        #: The body speeds (m/s, rad/s) the robot really had over the last step.
+        self.body = (0.0, 0.0)
+        #: Whether the room held the robot back over the last step.
+        self.blocked = False
 
     def step(self, linear_mps: float, angular_radps: float) -> np.ndarray:
         """The pose (3,) after one step with the command; also the body speeds the
-        robot really had are in :attr:`body`."""
+        robot really had are in :attr:`body`, and whether an obstacle held it
+        back in :attr:`blocked`."""
         left, right = self.drive.step(linear_mps, angular_radps)
         vl, vr = left * self._rl, right * self._rr
-        self.body = ((vl + vr) * 0.5, (vr - vl) / self._track)
-        self.x = motion.step(self.x, np.array(self.body), self._dt)
+        body = np.array([(vl + vr) * 0.5, (vr - vl) / self._track])
+        self._steps += 1
+        f = 1.0
+        if self._contact is not None:
+            f = self._allowed_fraction(body, self._steps * self._dt)
+        self.blocked = f < 1.0
+        # The wheels keep the speeds the driver gives them whatever the room
+        # does (self.drive is not touched): a robot pushing a wall spins its
+        # wheels (slip), and wheel encoders would count that turning. The
+        # offline robot has no encoders (it reports its true pose plus noise);
+        # body is the motion it really made.
+        body = f * body
+        self.body = (float(body[0]), float(body[1]))
+        if f > 0.0:
+            self.x = motion.step(self.x, body, self._dt)
         return self.x
+
+    def _allowed_fraction(self, body: np.ndarray, t_s: float) -> float:
+        """The largest of :data:`STEP_FRACTIONS` of the step with body speeds
+        ``body`` the room allows (0: none), the step ending at ``t_s`` (s).
+
+        A refused step is cut short along its own arc, not slid along the
+        obstacle: the wheels' grip resists sideways motion, and live (pybullet)
+        a robot driven into the doorway's wall is held there too."""
+        assert self._contact is not None
+        # A robot held back last step is likely held again: then every fraction
+        # is tried at once (one look at the room a step while it pushes).
+        fractions = STEP_FRACTIONS if self.blocked else STEP_FRACTIONS[:1]
+        for tried in (fractions, STEP_FRACTIONS[1:]):
+            ends = np.array([motion.step(self.x, f * body, self._dt) for f in tried])
+            ok = np.flatnonzero(self._contact.allowed(self.x, ends, t_s))
+            if len(ok):
+                return float(tried[ok[0]])
+            if len(fractions) > 1:
+                break  # every fraction was tried
+        return 0.0
 
     def run(self, commands: np.ndarray) -> np.ndarray:
         """Truth (k+1, 3) from the start pose through ``commands`` (k, 2), one a step."""
@@ -172,4 +234,4 @@ class Plant:
         return out
 
 
-__all__ = ["INSTANT", "Plant", "WheelDrive"]
+__all__ = ["INSTANT", "STEP_FRACTIONS", "Contact", "Plant", "WheelDrive"]
