@@ -32,6 +32,9 @@ function over a trajectory (the truth, sampled evenly), live and offline:
 * ``final_error_mm``: distance from the robot's final position to the stop mark
   (NaN for a course without one).
 
+:class:`RoomContact` is the offline plant's contact response on the same
+geometry: what the metrics count as a contact is what stops the robot.
+
 Geometry is planar: the footprint is the base's rectangle (``[robot]
 base_length_m`` x ``base_width_m``, centred on the pose), boxes their
 rectangles, walls the slabs around the floor, people discs at their scripted

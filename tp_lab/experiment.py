@@ -1002,7 +1002,7 @@ def write_task_figure(out: Path, exp: Experiment, results: dict[str, Any]) -> li
     display_color["asekf_dyn"] = "#8040c0"  # apart from the AS-EKF's blue
     fig, axes = plt.subplots(2, 2, figsize=(10, 7), dpi=110)
     panels = (
-        ("completion_time_s", "completion time (s)"),
+        ("completion_time_s", "completion time (s); x: not every run completed"),
         ("collisions", "collisions (contact episodes)"),
         ("path_error_rmse_mm", "path error RMSE (mm)"),
         ("stops", "stops (move-and-wait pauses)"),
@@ -1014,6 +1014,16 @@ def write_task_figure(out: Path, exp: Experiment, results: dict[str, Any]) -> li
             ys = [sc["displays"][d][metric]["mean"] for sc in scs]
             es = [sc["displays"][d][metric]["std"] for sc in scs]
             ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=d, color=display_color[d])
+        if metric == "completion_time_s":
+            # A mean over runs some of which gave up is no time: such points are
+            # marked along the top instead of vanishing, a row per display.
+            lo, hi = ax.get_ylim()
+            for i, d in enumerate(exp.displays):
+                gave_up = [x for x, sc in zip(xs, scs, strict=True)
+                           if sc["displays"][d]["completed"]["mean"] < 1.0]  # fmt: skip
+                y = hi + (0.06 + 0.05 * i) * (hi - lo)
+                ax.plot(gave_up, [y] * len(gave_up), "x", color=display_color[d], ms=7, mew=2)
+            ax.set_ylim(lo, hi + (0.1 + 0.05 * len(exp.displays)) * (hi - lo))
         ax.set_xlabel("delay each way (s)")
         ax.set_title(title)
         ax.grid(alpha=0.3)
