@@ -121,8 +121,11 @@ def test_three_processes_delay_follow_record_and_stop(
         assert abs(final.y) < 0.03
         # The AS-EKF removes most of the lag error (the paper: -72 %).
         run_dir = next((tmp_path / "runs").iterdir())
-        metrics = json.loads((run_dir / "metrics.json").read_text())["metrics"]
-        assert metrics["asekf"]["rmse_mm"] < 0.5 * metrics["ekf"]["rmse_mm"]
+        summary = json.loads((run_dir / "metrics.json").read_text())
+        metrics = summary["metrics"]
+        # On failure, what the run went through (stalls, lost feedback, refusals).
+        why = {k: summary.get(k) for k in ("loop", "faults", "estimator_stats", "delays_ms")}
+        assert metrics["asekf"]["rmse_mm"] < 0.5 * metrics["ekf"]["rmse_mm"], (metrics, why, err)
         assert metrics["ekf"]["rmse_mm"] > 5.0  # the lag is visible without compensation
         _check_recording(run_dir / "operator.rrd")
     finally:
