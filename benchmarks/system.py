@@ -20,9 +20,12 @@ themselves report:
   directly, the other receiving both; the overhead is each probe's
   difference between the two paths (and, for comparison, the difference of
   the two paths' percentiles);
-* the machine's own stalls: a process sleeping 1 ms again and again at the
-  highest priority it may take (nice -20 as root); its longest oversleep is a
-  stall no process of the run could have avoided;
+* each CPU's own stalls: on each CPU, a process sleeping 1 ms again and
+  again at the highest priority it may take (nice -20 as root); its longest
+  oversleep is a stall no process kept to that CPU could have avoided (this
+  VM's host deschedules a virtual CPU for tens of ms at times); the
+  operator's longest period is reported with how much of it its CPU (or, not
+  pinned, both CPUs at once) was stalled;
 * the AS-EKF's and the EKF's RMSE in that run.
 
 Three runs, in one invocation (the machine is shared and noisy, so the
@@ -30,7 +33,9 @@ baseline is measured beside the result):
 
 1. ``main``: the main job as the README runs it;
 2. ``busy``: the same with one busy-loop process competing for a core;
-3. ``legacy``: the baseline: the same with the rates of before issue 14
+3. ``unpinned``: the main job with ``tp-launch --no-pin``: every process may
+   run on any CPU, as before each kept to one (``--no-unpinned`` skips it);
+4. ``legacy``: the baseline: the same with the rates of before issue 14
    (commands and odometry at 500 Hz, the operator waking on every pose)
    (``--no-legacy`` skips it).
 
@@ -41,7 +46,7 @@ overhead p99 at most 600 µs; with the competitor no watchdog trip and a
 pose-to-estimate p99 at most 20 ms. Results go to
 ``benchmarks/results/system.json``.
 
-    python benchmarks/system.py [--no-legacy] [--no-busy] [--config FILE]
+    python benchmarks/system.py [--no-legacy] [--no-unpinned] [--no-busy] [--config FILE]
 
 ``--config FILE`` runs ``main`` and ``busy`` with that file (merged over the
 default, as ``tp-launch --config`` does): what a configuration costs.
@@ -79,6 +84,8 @@ ENDPOINT = "tcp/127.0.0.1:7447"
 ROBOT = "tp/robot1"
 #: Probe messages a second on each path.
 PROBE_HZ = 50.0
+#: How long the probes and stall detectors get to start before the job does (s).
+PROBE_WARMUP_S = 3.0
 #: How often the processes' CPU times are sampled (s).
 SAMPLE_S = 0.25
 #: The configuration of before issue 14 (the baseline run).
@@ -128,6 +135,8 @@ class CpuSampler:
     def __init__(self, root: int) -> None:
         self.root = root
         self.roles: dict[int, str] = {}
+        #: The CPU the operator keeps to (its ``--cpu``), if it does.
+        self.operator_cpu: int | None = None
         #: (monotonic time, {pid: cpu s}) samples.
         self.samples: list[tuple[float, dict[int, float]]] = []
         self._stop = threading.Event()
@@ -139,9 +148,12 @@ class CpuSampler:
             pids = descendants(self.root)
             for pid in sorted(pids):
                 if pid not in self.roles:
-                    role = _role(_cmdline(pid), self.roles.get(_ppid(pid)))
+                    cmd = _cmdline(pid)
+                    role = _role(cmd, self.roles.get(_ppid(pid)))
                     if role is not None:
                         self.roles[pid] = role
+                    if role == "operator" and "--cpu" in cmd:
+                        self.operator_cpu = int(cmd[cmd.index("--cpu") + 1])
             now = time.monotonic()
             self.samples.append((now, {p: cpu_s(p) for p in self.roles if p in pids}))
             self._stop.wait(SAMPLE_S)
@@ -212,13 +224,15 @@ def probe_receiver(go: Any, done: Any, out: Any) -> None:
     s.close()
 
 
-def stall_detector(done: Any, out: Any) -> None:
-    """The machine's own stalls: sleep 1 ms again and again at the highest
-    priority this user may take, and put the oversleeps beyond 5 ms, with the
-    longest, on ``out``, each as its ``time.monotonic()`` interval (the clock is
-    the machine's: the operator's longest period is stamped with it too). A gap
-    here is one no process of the run could avoid (the VM or the kernel held
-    every thread back)."""
+def stall_detector(cpu: int, go: Any, done: Any, out: Any) -> None:
+    """The stalls of one CPU: on ``cpu`` alone, sleep 1 ms again and again at the
+    highest priority this user may take, and put ``(cpu, result)`` on ``out``,
+    of the time from ``go`` to ``done``:
+    the oversleeps beyond 5 ms, with the longest, each as its
+    ``time.monotonic()`` interval (the clock is the machine's: the operator's
+    longest period is stamped with it too). A gap here is one no process kept to
+    that CPU could avoid (the VM's host or the kernel held the CPU back)."""
+    os.sched_setaffinity(0, {cpu})
     try:
         os.nice(-20)
     except OSError:
@@ -229,17 +243,34 @@ def stall_detector(done: Any, out: Any) -> None:
         time.sleep(0.001)
         now = time.monotonic()
         gap = now - last
-        worst = max(worst, gap)
-        if gap > 0.005:
-            gaps.append((last + 0.001, now))  # what was stalled beyond the sleep
+        if go.is_set():
+            worst = max(worst, gap)
+            if gap > 0.005:
+                gaps.append((last + 0.001, now))  # what was stalled beyond the sleep
         last = now
-    out.put({"longest_gap_ms": worst * 1e3, "gaps_over_5ms": len(gaps),
-             "gaps_over_20ms": sum(1 for a, b in gaps if b - a > 0.019),
-             "intervals": gaps})  # fmt: skip
+    out.put((cpu, {"longest_gap_ms": worst * 1e3, "gaps_over_5ms": len(gaps),
+                   "gaps_over_20ms": sum(1 for a, b in gaps if b - a > 0.019),
+                   "intervals": gaps}))  # fmt: skip
+
+
+def _intersect(
+    a: list[tuple[float, float]], b: list[tuple[float, float]]
+) -> list[tuple[float, float]]:
+    """The intervals in both ``a`` and ``b`` (each sorted, disjoint)."""
+    out, i, j = [], 0, 0
+    while i < len(a) and j < len(b):
+        lo, hi = max(a[i][0], b[j][0]), min(a[i][1], b[j][1])
+        if lo < hi:
+            out.append((lo, hi))
+        if a[i][1] < b[j][1]:
+            i += 1
+        else:
+            j += 1
+    return out
 
 
 def stalled_within(intervals: list[tuple[float, float]], t0: float, t1: float) -> float:
-    """How long (s) the machine was stalled inside ``[t0, t1]`` (monotonic s)."""
+    """How long (s) the stall ``intervals`` cover of ``[t0, t1]`` (monotonic s)."""
     return sum(max(0.0, min(b, t1) - max(a, t0)) for a, b in intervals)
 
 
@@ -258,10 +289,12 @@ def _tp_launch() -> list[str]:
     return [found]
 
 
-def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> dict[str, Any]:
-    """One main job; what it measured."""
+def run_once(
+    name: str, workdir: Path, extra_toml: str | None, busy: bool, pin: bool = True
+) -> dict[str, Any]:
+    """One main job (``tp-launch``, with ``--no-pin`` unless ``pin``); what it measured."""
     workdir.mkdir(parents=True)
-    argv = _tp_launch()
+    argv = _tp_launch() + ([] if pin else ["--no-pin"])
     if extra_toml is not None:
         (workdir / "run.toml").write_text(extra_toml)
         argv += ["--config", "run.toml"]
@@ -272,16 +305,25 @@ def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> di
     go, done = ctx.Event(), ctx.Event()
     q: Any = ctx.Queue()
     stalls_q: Any = ctx.Queue()
-    detector = ctx.Process(target=stall_detector, args=(done, stalls_q), daemon=True)
+    cpus = sorted(os.sched_getaffinity(0))
+    detectors = [
+        ctx.Process(target=stall_detector, args=(c, go, done, stalls_q), daemon=True)
+        for c in cpus
+    ]
+    probes = [
+        ctx.Process(target=probe_receiver, args=(go, done, q)),
+        ctx.Process(target=probe_sender, args=(go, done)),
+    ]
+    # Started (and their imports done) before the job: starting four Python
+    # processes once it drives would take the CPUs from it for a second.
+    for p in (*probes, *detectors):
+        p.start()
+    time.sleep(PROBE_WARMUP_S)
     t_start = time.monotonic()
     proc = subprocess.Popen(
         argv, cwd=workdir, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1
     )
     sampler = CpuSampler(proc.pid)
-    probes = [
-        ctx.Process(target=probe_receiver, args=(go, done, q)),
-        ctx.Process(target=probe_sender, args=(go, done)),
-    ]
     lines: list[tuple[float, str]] = []
     t_drive = t_done = None
     assert proc.stdout is not None
@@ -290,8 +332,6 @@ def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> di
         lines.append((now, line.rstrip("\n")))
         if t_drive is None and "driving with the" in line:
             t_drive = now
-            for p in (*probes, detector):
-                p.start()
             go.set()
         if t_done is None and "source is done" in line:
             t_done = now
@@ -300,11 +340,10 @@ def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> di
     t_end = time.monotonic()
     sampler.stop()
     done.set()
-    probe_rows = q.get(timeout=30) if t_drive is not None else {"via": [], "direct": []}
-    stalls = stalls_q.get(timeout=30) if t_drive is not None else {}
-    for p in (*probes, detector):
-        if p.pid is not None:  # started (the job reached "driving")
-            p.join(10)
+    probe_rows = q.get(timeout=30)
+    per_cpu = dict(stalls_q.get(timeout=30) for _ in cpus)
+    for p in (*probes, *detectors):
+        p.join(10)
     if competitor is not None:
         competitor.kill()
         competitor.join()
@@ -316,14 +355,21 @@ def run_once(name: str, workdir: Path, extra_toml: str | None, busy: bool) -> di
         print(text[-4000:], file=sys.stderr)
         raise SystemExit(f"{name}: the main job failed (exit {rc})")
     result = _measure(name, workdir, lines, sampler, probe_rows, (t_start, t_drive, t_done, t_end))
-    intervals = stalls.pop("intervals", [])
-    result["machine_stalls"] = stalls
+    intervals = {c: r.pop("intervals") for c, r in per_cpu.items()}
+    result["cpu_stalls"] = {str(c): r for c, r in per_cpu.items()}
+    whole: list[tuple[float, float]] | None = None
+    for c in cpus:
+        whole = intervals.get(c, []) if whole is None else _intersect(whole, intervals.get(c, []))
     op = result["operator"]
     end = op.pop("longest_period_end_monotonic_s", 0.0)
-    # The operator's longest period, and how much of it the whole machine was
-    # stalled for (what no process of the run could have avoided).
-    op["longest_period_machine_stall_ms"] = (
-        stalled_within(intervals, end - op["longest_period_ms"] * 1e-3, end) * 1e3 if end else None
+    op_cpu = sampler.operator_cpu
+    op["cpu"] = op_cpu
+    # The operator's longest period, and how much of it its CPU (when it keeps
+    # to one) or the whole machine was stalled for: what the operator could not
+    # have avoided.
+    stalls = intervals.get(op_cpu, []) if op_cpu is not None else (whole or [])
+    op["longest_period_stall_ms"] = (
+        stalled_within(stalls, end - op["longest_period_ms"] * 1e-3, end) * 1e3 if end else None
     )
     return result
 
@@ -413,6 +459,7 @@ def _fmt(r: dict[str, Any], base: dict[str, Any] | None) -> str:
         return f"  ({a / b:.2f}x {base['name']})" if b else ""
 
     roles = ", ".join(f"{k} {v:.2f}" for k, v in sorted(cpu.items()) if k != "total")
+    where = "the whole machine" if op.get("cpu") is None else f"its CPU ({op['cpu']})"
     lines = [
         f"== {r['name']} ({r['driving_s']:.0f} s driving)",
         f"CPU while driving: total {cpu['total']:.2f} cores{ratio(('cpu_driving_cores', 'total'))}"
@@ -420,15 +467,17 @@ def _fmt(r: dict[str, Any], base: dict[str, Any] | None) -> str:
         f"operator: longest period {op['longest_period_ms']:.1f} ms"
         f"{ratio(('operator', 'longest_period_ms'))}"
         + (
-            f" (the whole machine stalled {stall:.1f} ms of it)"
-            if (stall := op.get("longest_period_machine_stall_ms")) is not None
+            f" ({where} stalled {stall:.1f} ms of it)"
+            if (stall := op.get("longest_period_stall_ms")) is not None
             else ""
         )
         + f", ticks caught up {op['ticks_caught_up']}",
-        f"the machine's own stalls (a 1 ms sleeper at top priority): longest "
-        f"{r['machine_stalls'].get('longest_gap_ms', float('nan')):.1f} ms, "
-        f"{r['machine_stalls'].get('gaps_over_5ms', 0)} over 5 ms, "
-        f"{r['machine_stalls'].get('gaps_over_20ms', 0)} over 20 ms",
+        "the CPUs' own stalls (a 1 ms sleeper at top priority on each): "
+        + "; ".join(
+            f"CPU {c}: longest {st['longest_gap_ms']:.1f} ms, {st['gaps_over_5ms']} over 5 ms, "
+            f"{st['gaps_over_20ms']} over 20 ms"
+            for c, st in r["cpu_stalls"].items()
+        ),
         f"pose-to-estimate: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms"
         f"{ratio(('operator', 'pose_to_estimate_ms', 'p99'))}, max {lat['max']:.1f} ms"
         f" ({lat['n']} poses)",
@@ -452,26 +501,32 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--no-legacy", action="store_true", help="skip the baseline run")
     parser.add_argument("--no-busy", action="store_true", help="skip the run with a competitor")
+    parser.add_argument(
+        "--no-unpinned", action="store_true", help="skip the run with tp-launch --no-pin"
+    )
     parser.add_argument("--config", metavar="FILE", help="a run configuration for main and busy")
     args = parser.parse_args()
     mine = Path(args.config).read_text() if args.config else None
     tmp = Path(tempfile.mkdtemp(prefix="tp-system-"))
     print(f"machine: {os.cpu_count()} CPUs; runs in {tmp}", flush=True)
-    plan: list[tuple[str, str | None, bool]] = [("main", mine, False)]
+    plan: list[tuple[str, str | None, bool, bool]] = [("main", mine, False, True)]
     if not args.no_busy:
-        plan.append(("busy", mine, True))
+        plan.append(("busy", mine, True, True))
+    if not args.no_unpinned:
+        plan.append(("unpinned", mine, False, False))
     if not args.no_legacy:
-        plan.append(("legacy", LEGACY_TOML, False))
+        plan.append(("legacy", LEGACY_TOML, False, True))
     results: dict[str, dict[str, Any]] = {}
-    for name, toml, busy in plan:
-        results[name] = run_once(name, tmp / name, toml, busy)
+    for name, toml, busy, pin in plan:
+        results[name] = run_once(name, tmp / name, toml, busy, pin)
         base = results.get("legacy") if name != "legacy" else None
         print(_fmt(results[name], base), flush=True)
-    if "legacy" in results:
-        print("\n(ratios against legacy, measured in this invocation)")
-        for name in results:
-            if name != "legacy":
-                print(_fmt(results[name], results["legacy"]), flush=True)
+    for against in ("unpinned", "legacy"):
+        if against in results:
+            print(f"\n(ratios against {against}, measured in this invocation)")
+            for name in results:
+                if name not in (against, "legacy"):
+                    print(_fmt(results[name], results[against]), flush=True)
     RESULTS.parent.mkdir(exist_ok=True)
     from tp_common import jsonio
 

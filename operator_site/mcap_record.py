@@ -72,6 +72,7 @@ from mcap.records import Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from tp_common.cpu import unpin_child
 from tp_common.ros2 import messages as m
 from tp_common.wire import CameraFrame, CmdVel, Pose
 
@@ -464,6 +465,8 @@ def serve(conn: Connection) -> None:
     # Below the operator when the two compete for a core. Not SCHED_IDLE, as the
     # renderer: a starved writer would drop the run's messages, not just frames.
     os.nice(WRITER_NICE)
+    # Not held to the CPU a pinned operator keeps to: it takes whichever is free.
+    unpin_child()
     try:
         path, estimators, frames, flush_period_s = conn.recv()
     except EOFError:

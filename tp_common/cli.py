@@ -25,6 +25,7 @@ from tp_common.config import (
     load_config,
     with_zenoh_overrides,
 )
+from tp_common.cpu import CpuError, pin
 from tp_common.session import SessionError
 
 #: Exit status for bad configuration or arguments (as argparse uses).
@@ -159,10 +160,22 @@ def run_main(
     """
     parser = argparse.ArgumentParser(prog=prog, description=description)
     add_common_args(parser)
+    parser.add_argument(
+        "--cpu",
+        type=int,
+        metavar="N",
+        help="keep this process's threads on CPU N (tp-launch does it; see tp_common/cpu.py)",
+    )
     if extra_args is not None:
         extra_args(parser)
     args = parser.parse_args(argv)
     setup_logging(prog, args.verbose)
+    if args.cpu is not None:
+        try:
+            pin(args.cpu)
+        except CpuError as exc:
+            print(f"{prog}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     # The three processes share the host's cores; BLAS worker threads would spin
     # against them, and the estimator's rank-3 updates run faster on one thread.
     threadpool_limits(1)

@@ -3,6 +3,7 @@
 Starts the channel, the remote site and the operator with the same flags;
 forwards SIGINT/SIGTERM to all of them; when the operator finishes its run (or
 any process ends), asks the others to stop with SIGINT; reports every exit code.
+Each process keeps to one CPU unless ``--no-pin`` (:mod:`tp_common.cpu`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import time
 from collections.abc import Sequence
 from typing import IO
 
+from tp_common import cpu
 from tp_common.cli import EXIT_USAGE, add_common_args, common_argv, load_run_config
 from tp_common.config import ConfigError
 
@@ -66,9 +68,13 @@ def _channel_up(channel: subprocess.Popen[bytes], signalled: set[str]) -> bool:
     return True
 
 
-def launch(argv_common: list[str], viewer: str) -> int:
-    """Run the three processes to completion; return the launcher's exit status."""
+def launch(argv_common: list[str], viewer: str, pin: bool = True) -> int:
+    """Run the three processes to completion; return the launcher's exit status.
+
+    ``pin``: keep each process on a CPU (:func:`tp_common.cpu.plan`).
+    """
     procs: dict[str, subprocess.Popen[bytes]] = {}
+    cpus = cpu.plan([n for n, _ in PROCESSES], cpu.allowed()) if pin else {}
     signalled: set[str] = set()
 
     def forward(signum: int, _frame: object) -> None:
@@ -78,6 +84,8 @@ def launch(argv_common: list[str], viewer: str) -> int:
         signal.signal(sig, forward)
     for name, module in PROCESSES:
         extra = ["--viewer", viewer] if name == "operator" else []
+        if name in cpus:
+            extra += ["--cpu", str(cpus[name])]
         first = name == "channel"
         # Each child in its own session: a Ctrl-C reaches them once, from here.
         procs[name] = subprocess.Popen(
@@ -125,13 +133,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     add_common_args(parser)
     parser.add_argument("--viewer", default="none", help="passed to tp-operator")
+    parser.add_argument(
+        "--no-pin",
+        action="store_true",
+        help="let the three processes run on any CPU (by default each keeps to one: "
+        "the operator on one, the channel and the robot on another)",
+    )
     args = parser.parse_args(argv)
     try:
         load_run_config(args)  # refuse a bad config before starting anything
     except ConfigError as exc:
         print(f"tp-launch: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    return launch(common_argv(args), args.viewer)
+    return launch(common_argv(args), args.viewer, pin=not args.no_pin)
 
 
 if __name__ == "__main__":

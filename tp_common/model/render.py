@@ -40,6 +40,7 @@ import pybullet as p
 import pybullet_data
 
 from tp_common.config import RemoteConfig, RunConfig
+from tp_common.cpu import unpin_child
 from tp_common.model.room import World
 
 log = logging.getLogger(__name__)
@@ -153,6 +154,9 @@ def serve(
     # A Ctrl-C in a terminal reaches the whole process group; the parent decides
     # when the renderer stops.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Not held to the CPU a pinned parent keeps to: at the lowest priority it
+    # takes whichever CPU is free.
+    unpin_child()
     # When the two compete for a core, the control loop comes first: SCHED_IDLE
     # runs the renderer only on a core nothing else wants, and any waking thread
     # preempts it at once (a nice value alone left 5 ms stalls of the loop). The
