@@ -307,8 +307,7 @@ def run_once(
     stalls_q: Any = ctx.Queue()
     cpus = sorted(os.sched_getaffinity(0))
     detectors = [
-        ctx.Process(target=stall_detector, args=(c, go, done, stalls_q), daemon=True)
-        for c in cpus
+        ctx.Process(target=stall_detector, args=(c, go, done, stalls_q), daemon=True) for c in cpus
     ]
     probes = [
         ctx.Process(target=probe_receiver, args=(go, done, q)),
