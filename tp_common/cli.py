@@ -25,7 +25,7 @@ from tp_common.config import (
     load_config,
     with_zenoh_overrides,
 )
-from tp_common.cpu import CpuError, pin
+from tp_common.cpu import CpuError, pin, short_slices
 from tp_common.session import SessionError
 
 #: Exit status for bad configuration or arguments (as argparse uses).
@@ -170,6 +170,8 @@ def run_main(
         extra_args(parser)
     args = parser.parse_args(argv)
     setup_logging(prog, args.verbose)
+    # Every process of a run is a loop that must wake on time (tp_common/cpu.py).
+    short_slices()
     if args.cpu is not None:
         try:
             pin(args.cpu)

@@ -56,22 +56,36 @@ CHILD = textwrap.dedent(
     t.start()  # a thread that exists before the pin, as BLAS's do
     started.wait()
     cpu.pin(int(sys.argv[1]))
+    sliced = cpu.short_slices()
     later = threading.Thread(target=lambda: time.sleep(5), daemon=True)
     later.start()
-    masks = {tid: sorted(os.sched_getaffinity(int(tid))) for tid in os.listdir("/proc/self/task")}
+
+    def slice_ns(tid):
+        for line in open(f"/proc/self/task/{tid}/sched"):
+            if line.startswith("se.slice"):
+                return int(line.split(":")[1])
+        return None
+
+    tids = os.listdir("/proc/self/task")
     helper = subprocess.run(
         [sys.executable, "-c",
          "import os; from tp_common import cpu; b = sorted(os.sched_getaffinity(0)); "
-         "cpu.unpin_child(); print(b, sorted(os.sched_getaffinity(0)))"],
+         "cpu.unpin_child(); "
+         "s = [l for l in open('/proc/self/sched') if l.startswith('se.slice')]; "
+         "print(b, sorted(os.sched_getaffinity(0)), int(s[0].split(':')[1]) if s else None)"],
         capture_output=True, text=True, check=True,
     )
-    print(json.dumps({"threads": list(masks.values()), "helper": helper.stdout.strip()}))
+    print(json.dumps({
+        "threads": [sorted(os.sched_getaffinity(int(t))) for t in tids],
+        "slices": [slice_ns(t) for t in tids], "sliced": sliced,
+        "helper": helper.stdout.split(),
+    }))
     """
 )
 
 
 @two_cpus
-def test_every_thread_is_pinned_and_a_helper_gets_the_cpus_back() -> None:
+def test_every_thread_is_pinned_and_sliced_and_a_helper_gets_both_back() -> None:
     target = CPUS[-1]
     env = {k: v for k, v in os.environ.items() if k != cpu.ENV_BEFORE}
     r = subprocess.run(
@@ -86,7 +100,13 @@ def test_every_thread_is_pinned_and_a_helper_gets_the_cpus_back() -> None:
     assert len(out["threads"]) >= 3  # main, the earlier thread, the later one
     assert all(mask == [target] for mask in out["threads"]), out
     # The helper started pinned (inherited) and took back the parent's CPUs.
-    assert out["helper"] == f"[{target}] {CPUS}"
+    assert " ".join(out["helper"]).startswith(f"[{target}] {CPUS}"), out
+    if out["sliced"]:  # a kernel that takes custom slices (Linux 6.6+)
+        short = round(cpu.SLICE_S * 1e9)
+        # Every thread, the one started after too, has the short slice ...
+        assert all(s == short for s in out["slices"]), out
+        # ... and the helper is back on the scheduler's default.
+        assert int(out["helper"][-1]) != short, out
 
 
 def test_unpin_child_without_a_pinned_parent_changes_nothing(
