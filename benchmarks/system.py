@@ -25,7 +25,9 @@ themselves report:
   oversleep is a stall no process kept to that CPU could have avoided (this
   VM's host deschedules a virtual CPU for tens of ms at times); the
   operator's longest period is reported with how much of it its CPU (or, not
-  pinned, both CPUs at once) was stalled;
+  pinned, both CPUs at once) was stalled, and with the longest of its 16
+  longest periods (``metrics.json`` ``loop.longest_periods``) in which its CPU
+  was not stalled at all: the loop's own;
 * the AS-EKF's and the EKF's RMSE in that run.
 
 Three runs, in one invocation (the machine is shared and noisy, so the
@@ -86,6 +88,8 @@ ROBOT = "tp/robot1"
 PROBE_HZ = 50.0
 #: How long the probes and stall detectors get to start before the job does (s).
 PROBE_WARMUP_S = 3.0
+#: A period stalled less than this is the loop's own (s).
+STALL_FREE_S = 1e-3
 #: How often the processes' CPU times are sampled (s).
 SAMPLE_S = 0.25
 #: The configuration of before issue 14 (the baseline run).
@@ -370,6 +374,16 @@ def run_once(
     op["longest_period_stall_ms"] = (
         stalled_within(stalls, end - op["longest_period_ms"] * 1e-3, end) * 1e3 if end else None
     )
+    # The loop's own longest: the longest period none of which was stalled
+    # (None when every period kept was).
+    op["longest_unstalled_period_ms"] = next(
+        (
+            ms
+            for ms, end_s in op.pop("longest_periods")
+            if stalled_within(stalls, end_s - ms * 1e-3, end_s) < STALL_FREE_S
+        ),
+        None,
+    )
     return result
 
 
@@ -430,6 +444,7 @@ def _measure(
             "longest_period_end_monotonic_s": metrics["loop"].get(
                 "longest_period_end_monotonic_s", 0.0
             ),
+            "longest_periods": metrics["loop"].get("longest_periods", []),
             "ticks_caught_up": metrics["loop"]["ticks_caught_up"],
             "pose_to_estimate_ms": metrics["pose_to_estimate_latency_ms"],
         },
@@ -470,7 +485,9 @@ def _fmt(r: dict[str, Any], base: dict[str, Any] | None) -> str:
             if (stall := op.get("longest_period_stall_ms")) is not None
             else ""
         )
-        + f", ticks caught up {op['ticks_caught_up']}",
+        + f"; the longest {where} was not stalled in: "
+        + (f"{own:.1f} ms" if (own := op.get("longest_unstalled_period_ms")) is not None else "-")
+        + f"; ticks caught up {op['ticks_caught_up']}",
         "the CPUs' own stalls (a 1 ms sleeper at top priority on each): "
         + "; ".join(
             f"CPU {c}: longest {st['longest_gap_ms']:.1f} ms, {st['gaps_over_5ms']} over 5 ms, "

@@ -621,6 +621,8 @@ def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
             "longest_period_ms": timing.max_period_s * 1e3,
             # CLOCK_MONOTONIC at its end, the machine's clock: what else happened then.
             "longest_period_end_monotonic_s": timing.max_period_end_s,
+            # The longest few, as [ms, CLOCK_MONOTONIC at the end], longest first.
+            "longest_periods": [[d * 1e3, end] for d, end in timing.longest_periods()],
             "ticks_caught_up": loop.late_ticks,
             "commands_skipped": loop.skipped_commands,
             "wakes": station.wakes,

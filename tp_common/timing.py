@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import heapq
 import time
 
 import numpy as np
@@ -25,6 +26,8 @@ class RateLoop:
 
     #: Behind by more than this many periods: resynchronise.
     RESYNC_PERIODS = 10
+    #: How many of the longest periods are kept, with the time each ended.
+    LONGEST_KEPT = 16
 
     def __init__(
         self, rate_hz: float, keep: int = 50000, resync_periods: int | None = None
@@ -38,6 +41,8 @@ class RateLoop:
         #: the machine's, shared by its processes: a benchmark can tell what else
         #: happened in that period).
         self.max_period_end_s = 0.0
+        # The longest periods, a min-heap of (period s, end monotonic s).
+        self._longest: list[tuple[float, float]] = []
         self._errors = np.zeros(keep)
         self._next = time.monotonic() + self.period_s
         self._last = time.monotonic()
@@ -67,7 +72,18 @@ class RateLoop:
         if period > self.max_period_s:
             self.max_period_s = period
             self.max_period_end_s = now
+        longest = self._longest
+        if len(longest) < self.LONGEST_KEPT:
+            heapq.heappush(longest, (period, now))
+        elif period > longest[0][0]:
+            heapq.heapreplace(longest, (period, now))
         return now
+
+    def longest_periods(self) -> list[tuple[float, float]]:
+        """The :data:`LONGEST_KEPT` longest periods, longest first, each as
+        ``(period s, time.monotonic() at its end)``: a benchmark can tell which
+        of them the machine itself stalled."""
+        return sorted(self._longest, reverse=True)
 
     def wait(self) -> None:
         """Sleep until the next deadline and record the period just ended."""

@@ -41,3 +41,22 @@ def test_the_longest_period_is_stamped_with_the_machines_clock() -> None:
     clock.record()
     assert clock.max_period_end_s == t_long
     assert clock.max_period_s == pytest.approx(0.05, abs=0.03)
+
+
+def test_the_longest_periods_are_kept_longest_first_each_with_its_end() -> None:
+    """A benchmark can set aside those of the longest periods the machine stalled
+    and still find the loop's own longest."""
+    clock = RateLoop(1000.0)
+    clock.restart()
+    ends = {}
+    for ms in (10, 40, 1, 25, 60, 2):
+        time.sleep(ms * 1e-3)
+        ends[ms] = clock.record()
+    for _ in range(2 * RateLoop.LONGEST_KEPT):  # short periods do not push them out
+        clock.record()
+    kept = clock.longest_periods()
+    assert len(kept) == RateLoop.LONGEST_KEPT
+    assert [d for d, _ in kept] == sorted((d for d, _ in kept), reverse=True)
+    top = kept[:4]
+    assert [end for _, end in top] == [ends[60], ends[40], ends[25], ends[10]]
+    assert top[0][0] == clock.max_period_s and top[0][1] == clock.max_period_end_s
