@@ -352,30 +352,38 @@ def run_offline(
     )
 
 
-def run_live(
-    exp: Experiment, scenario: Scenario, seed: int, workdir: Path
-) -> tuple[dict[str, dict[str, float]], Path]:
-    """One live run of the real processes; the operator's metrics and its trajectory CSV."""
-    port = free_port()
-    table = as_table(scenario.cfg)
-    table["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{port}"
+def _launch(
+    table: dict[str, Any], seed: int, workdir: Path, name: str, timeout_s: float
+) -> tuple[dict[str, Any], Path]:
+    """Run the real processes (``tp-launch``) on the run configuration ``table``
+    with a free port of their own and ``seed``, into ``workdir/name``; the
+    operator's ``metrics.json`` and its run directory."""
+    table["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{free_port()}"
     table["channel"]["seed"] = int(seed)
     table["remote"]["seed"] = int(seed)
-    table["estimator"]["run"] = list(exp.estimators)
-    out_dir = workdir / f"live-{scenario.name}-{seed}"
+    out_dir = workdir / name
     table["operator"]["out_dir"] = str(out_dir)
-    cfg_path = workdir / f"live-{scenario.name}-{seed}.toml"
+    cfg_path = workdir / f"{name}.toml"
     cfg_path.write_text(_to_toml(table))
     proc = subprocess.run(
         [sys.executable, "-m", "tp_common.launch", "--config", str(cfg_path)],
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=timeout_s,
     )
     if proc.returncode != 0:
-        raise RuntimeError(f"live run {scenario.name} seed {seed} failed:\n{proc.stderr[-2000:]}")
+        raise RuntimeError(f"live run {name} failed:\n{proc.stderr[-2000:]}")
     run_dir = next(out_dir.iterdir())
-    summary = json.loads((run_dir / "metrics.json").read_text())
+    return json.loads((run_dir / "metrics.json").read_text()), run_dir
+
+
+def run_live(
+    exp: Experiment, scenario: Scenario, seed: int, workdir: Path
+) -> tuple[dict[str, dict[str, float]], Path]:
+    """One live run of the real processes; the operator's metrics and its trajectory CSV."""
+    table = as_table(scenario.cfg)
+    table["estimator"]["run"] = list(exp.estimators)
+    summary, run_dir = _launch(table, seed, workdir, f"live-{scenario.name}-{seed}", 600.0)
     metrics = summary["metrics"]
     for n, st in summary.get("estimator_stats", {}).items():
         if n in metrics and st.get("mean_nis") is not None:
@@ -919,25 +927,8 @@ def run_task_live(
 ) -> dict[str, float]:
     """One live task run of the real processes: the operator's task metrics."""
     cfg = _task_cfg(exp, sc, display)
-    port = free_port()
-    table = as_table(cfg)
-    table["zenoh"]["endpoint"] = f"tcp/127.0.0.1:{port}"
-    table["channel"]["seed"] = int(seed)
-    table["remote"]["seed"] = int(seed)
     name = f"live-{sc.name}-{display}-{seed}"
-    table["operator"]["out_dir"] = str(workdir / name)
-    cfg_path = workdir / f"{name}.toml"
-    cfg_path.write_text(_to_toml(table))
-    proc = subprocess.run(
-        [sys.executable, "-m", "tp_common.launch", "--config", str(cfg_path)],
-        capture_output=True,
-        text=True,
-        timeout=cfg.operator.task.timeout_s + 120,
-    )
-    if proc.returncode != 0:
-        raise RuntimeError(f"live run {name} failed:\n{proc.stderr[-2000:]}")
-    run_dir = next((workdir / name).iterdir())
-    summary = json.loads((run_dir / "metrics.json").read_text())
+    summary, _ = _launch(as_table(cfg), seed, workdir, name, cfg.operator.task.timeout_s + 120)
     return {k: (math.nan if v is None else float(v)) for k, v in summary["task"].items()}
 
 
