@@ -104,17 +104,18 @@ def short_slices() -> bool:
 
 
 def unpin_child() -> None:
-    """In a helper process started by a pinned one: run on the CPUs the parent
-    could use before it was pinned (a no-op when it was not)."""
+    """In a helper process started by a pinned one: every thread back on the
+    scheduler's default slice and on the CPUs the parent could use before it was
+    pinned (a no-op when it was not)."""
+    before = os.environ.get(ENV_BEFORE)
+    cpus = {int(c) for c in before.split(",")} if before else None
     for tid in os.listdir("/proc/self/task"):
         set_slice(0.0, int(tid))
-    before = os.environ.get(ENV_BEFORE)
-    if not before:
-        return
-    try:
-        os.sched_setaffinity(0, {int(c) for c in before.split(",")})
-    except (OSError, ValueError):  # CPUs gone since (hotplug, cgroup change): keep the parent's
-        pass
+        if cpus is not None:
+            try:
+                os.sched_setaffinity(int(tid), cpus)
+            except (OSError, ValueError):  # ended, or CPUs gone since: keep the parent's
+                pass
 
 
 def plan(names: Sequence[str], cpus: Sequence[int]) -> dict[str, int]:
