@@ -40,6 +40,8 @@ ENV_BEFORE = "TP_CPUS_BEFORE_PIN"
 SLICE_S = 0.3e-3
 #: ``sched_setattr``'s syscall number, by machine (Linux).
 _SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}
+#: ``SCHED_FLAG_KEEP_POLICY``: the thread keeps its policy (SCHED_IDLE stays idle).
+_KEEP_POLICY = 0x08
 
 
 class CpuError(ValueError):
@@ -83,10 +85,10 @@ def set_slice(slice_s: float, tid: int = 0) -> bool:
     number = _SCHED_SETATTR.get(platform.machine())
     if number is None:
         return False
-    # struct sched_attr: size, policy, flags, nice, priority, runtime (the
-    # slice, ns), deadline, period, util_min, util_max.
-    attr = struct.pack("=IIQiIQQQII", 56, 0, 0, os.getpriority(os.PRIO_PROCESS, tid), 0,
-                       round(slice_s * 1e9), 0, 0, 0, 0)  # fmt: skip
+    # struct sched_attr: size, policy, flags, nice (kept), priority, runtime
+    # (the slice, ns), deadline, period, util_min, util_max.
+    attr = struct.pack("=IIQiIQQQII", 56, 0, _KEEP_POLICY, os.getpriority(os.PRIO_PROCESS, tid),
+                       0, round(slice_s * 1e9), 0, 0, 0, 0)  # fmt: skip
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         return int(libc.syscall(number, tid, ctypes.create_string_buffer(attr), 0)) == 0
