@@ -14,6 +14,7 @@ measurement rolled forward with the commands sent since.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -22,7 +23,37 @@ from estimator.base import EstimatorBase
 from estimator.ekf3 import Sym, full, sym
 
 
-class ReplayEkf(EstimatorBase):
+class LazyCovariances:
+    """The ring of the last ``_m`` ticks' posteriors both replays keep, with
+    covariances made exact only when asked for (:meth:`_cov_upto`).
+
+    The replay keeps ``_xs``, ``_Ps`` and ``_us`` (state, covariance and command
+    of tick ``t`` at ``t % _m``), ``_valid`` (the newest tick whose covariance is
+    exact) and :meth:`_step` (one predict of a state and its covariance).
+    """
+
+    _m: int
+    _valid: int
+    _xs: list[Any]
+    _Ps: list[Any]
+    _us: list[Any]
+
+    def _step(self, x: Any, P: Any, u: Any) -> tuple[Any, Any]:
+        raise NotImplementedError
+
+    def _cov_upto(self, t: int) -> None:
+        """Make the covariances of ticks up to ``t`` exact: each the predict of
+        the one before (those ticks have no measurement, or a replay would have
+        made them exact)."""
+        m = self._m
+        while self._valid < t:
+            prev = self._valid % m
+            _, P = self._step(self._xs[prev], self._Ps[prev], self._us[prev])
+            self._valid += 1
+            self._Ps[self._valid % m] = P
+
+
+class ReplayEkf(LazyCovariances, EstimatorBase):
     """EKF that re-filters from history when a late measurement arrives.
 
     The replay runs O(lag) EKF steps per late measurement, on the plain-float
@@ -106,17 +137,6 @@ class ReplayEkf(EstimatorBase):
         """One predict (:func:`estimator.ekf3.predict`) with this tick's process noise."""
         q = ekf3.process_noise(self._q, x, u, self._dt_s, self.velocity_noise)
         return ekf3.predict(x, P, u, self._dt_s, q)
-
-    def _cov_upto(self, t: int) -> None:
-        """Make the covariances of ticks up to ``t`` exact: each the predict of
-        the one before (those ticks have no measurement, or a replay would have
-        made them exact)."""
-        m = self._m
-        while self._valid < t:
-            prev = self._valid % m
-            _, P = self._step(self._xs[prev], self._Ps[prev], self._us[prev])
-            self._valid += 1
-            self._Ps[self._valid % m] = P
 
     def _predict(self, u: np.ndarray, dt_s: float) -> None:
         m = self._m

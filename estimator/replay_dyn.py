@@ -14,9 +14,10 @@ import numpy as np
 
 from estimator import dynamics, motion
 from estimator.base import EstimatorBase
+from estimator.replay import LazyCovariances
 
 
-class ReplayDynEkf(EstimatorBase):
+class ReplayDynEkf(LazyCovariances, EstimatorBase):
     """EKF on the response model that re-filters from history when a late
     measurement arrives.
 
@@ -99,15 +100,6 @@ class ReplayDynEkf(EstimatorBase):
     def _mean_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The state of :meth:`_step` alone (the same arithmetic)."""
         return np.array(dynamics.response_mean(x.tolist(), u, self._dt_s, self.params))
-
-    def _cov_upto(self, t: int) -> None:
-        """Make the covariances of ticks up to ``t`` exact (see :meth:`_replay_from`)."""
-        m = self._m
-        while self._valid < t:
-            prev = self._valid % m
-            _, P = self._step(self._xs[prev], self._Ps[prev], self._us[prev])
-            self._valid += 1
-            self._Ps[self._valid % m] = P
 
     def _measure(
         self, x: np.ndarray, P: np.ndarray, z: np.ndarray
