@@ -26,6 +26,7 @@ runs then preempts it at once instead of waiting for its slice to end.
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import platform
 import struct
@@ -63,7 +64,8 @@ def pin(cpu: int) -> None:
     """
     cpus = allowed()
     if cpu not in cpus:
-        raise CpuError(f"--cpu {cpu}: not one of this process's CPUs ({_ranges(cpus)})")
+        listed = ", ".join(str(c) for c in cpus)
+        raise CpuError(f"--cpu {cpu}: not one of this process's CPUs ({listed})")
     os.environ.setdefault(ENV_BEFORE, ",".join(str(c) for c in cpus))
     # Threads started before this (BLAS's, at numpy's import) each have their own mask.
     for tid in os.listdir("/proc/self/task"):
@@ -90,10 +92,14 @@ def set_slice(slice_s: float, tid: int = 0) -> bool:
     attr = struct.pack("=IIQiIQQQII", 56, 0, _KEEP_POLICY, os.getpriority(os.PRIO_PROCESS, tid),
                        0, round(slice_s * 1e9), 0, 0, 0, 0)  # fmt: skip
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return int(libc.syscall(number, tid, ctypes.create_string_buffer(attr), 0)) == 0
+        return int(_libc().syscall(number, tid, ctypes.create_string_buffer(attr), 0)) == 0
     except (OSError, AttributeError):
         return False
+
+
+@functools.cache
+def _libc() -> ctypes.CDLL:
+    return ctypes.CDLL(None, use_errno=True)
 
 
 def short_slices() -> bool:
@@ -134,10 +140,6 @@ def plan(names: Sequence[str], cpus: Sequence[int]) -> dict[str, int]:
     if "operator" in names:
         out["operator"] = cpus[0]
     return out
-
-
-def _ranges(cpus: Sequence[int]) -> str:
-    return ", ".join(str(c) for c in cpus)
 
 
 __all__ = ["ENV_BEFORE", "CpuError", "allowed", "pin", "plan", "unpin_child"]
