@@ -261,6 +261,10 @@ class RemoteConfig:
     #: What the robot speaks: "native" (docs/protocol.md) or "ros2" (a ROS 2 node over
     #: rmw_zenoh's wire, ``[ros2]``, docs/ros2.md).
     interface: str = "native"
+    #: Where the robot keeps what must survive a restart of its process (the e-stop
+    #: latch, ``remote_site/state.py``); "" for the default,
+    #: ``$XDG_STATE_HOME/telepresence/<namespace>/<robot_id>``.
+    state_dir: str = ""
 
     def validate(self) -> None:
         if self.plant not in PLANT_PROFILES:
