@@ -3,7 +3,10 @@
 ``<ns>/<robot>/remote/out/camera``.
 
 The child has its own Zenoh session, so not even the 57 kB payload of a frame
-passes through the control loop's process. Freshness: at most one frame is in
+passes through the control loop's process. It connects where the robot
+connects and listens nowhere (:data:`tp_common.session.HELPER_ROLE`): the
+robot's ``--listen`` endpoint is the robot's, and a second session there would
+fail with "address already in use". Freshness: at most one frame is in
 flight; a frame due while the previous one is still being rendered is skipped
 and counted, never queued.
 """
@@ -21,7 +24,7 @@ from remote_site.ros2 import camera_publisher
 from tp_common.config import RunConfig
 from tp_common.model.render import FrameRequest, FrameSink, RenderReply, RenderWorker, serve
 from tp_common.ros2 import messages
-from tp_common.session import open_session
+from tp_common.session import HELPER_ROLE, open_session
 from tp_common.wire import REMOTE, CameraFrame, Keys, encode_camera
 
 
@@ -33,7 +36,7 @@ class CameraWorker(RenderWorker):
 
 def publisher(cfg: RunConfig, stack: ExitStack) -> FrameSink:
     """The child's sink: a Zenoh session of the robot's that publishes each frame."""
-    session = open_session(cfg.zenoh, "remote")
+    session = open_session(cfg.zenoh, HELPER_ROLE)
     stack.callback(session.close)
     w, h = cfg.remote.camera_width_px, cfg.remote.camera_height_px
     if cfg.remote.interface == "ros2":

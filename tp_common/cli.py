@@ -26,10 +26,12 @@ from tp_common.config import (
     with_zenoh_overrides,
 )
 from tp_common.cpu import CpuError, pin, short_slices
-from tp_common.session import SessionError
+from tp_common.session import SessionError, SessionStoppedError, SessionTimeoutError, stop_waiting
 
 #: Exit status for bad configuration or arguments (as argparse uses).
 EXIT_USAGE = 2
+#: Exit status when the router or channel never answered (``[zenoh] connect_timeout_s``).
+EXIT_UNREACHABLE = 1
 
 
 def add_common_args(parser: argparse.ArgumentParser) -> None:
@@ -132,6 +134,7 @@ class StopFlag:
     def _handler(self, signum: int, _frame: object) -> None:
         self.signal_name = signal.Signals(signum).name
         self._event.set()
+        stop_waiting()  # a process still waiting for its router stops waiting
 
     def set(self) -> None:
         """Ask the loop to stop."""
@@ -156,7 +159,8 @@ def run_main(
     """Parse the common flags, load the config and run ``work``; map errors to exits.
 
     A bad config or a Zenoh endpoint that cannot be used prints one line to
-    stderr and returns :data:`EXIT_USAGE`.
+    stderr and returns :data:`EXIT_USAGE`; a router or channel that never
+    answered, :data:`EXIT_UNREACHABLE`; a stop while waiting for it, 0.
     """
     parser = argparse.ArgumentParser(prog=prog, description=description)
     add_common_args(parser)
@@ -186,6 +190,12 @@ def run_main(
     try:
         cfg = load_run_config(args)
         return work(cfg, args, stop)
+    except SessionTimeoutError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except SessionStoppedError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 0
     except (ConfigError, SessionError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_USAGE

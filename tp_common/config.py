@@ -79,8 +79,12 @@ class ZenohConfig:
     config_file: str
     namespace: str
     robot_id: str
+    #: How long a process that connects waits for its router or channel to
+    #: answer, retrying, before it gives up (s; 0: one attempt; inf: forever).
+    connect_timeout_s: float
 
     def validate(self) -> None:
+        _non_negative(self, "connect_timeout_s")
         if self.mode not in ZENOH_MODES:
             raise _FieldError("mode", f"must be one of {', '.join(ZENOH_MODES)}")
         for name in ("namespace", "robot_id"):

@@ -11,6 +11,18 @@ Router topology (``tp-router``, see ``docs/deploy.md``): the router listens on
 ``[zenoh] endpoint`` and every process in client mode connects to it and listens
 nowhere.
 
+A helper process of a site (the robot's camera renderer, :data:`HELPER_ROLE`)
+opens its own session, which connects where its parent connects and listens
+nowhere: a second session on its parent's ``--listen`` endpoint would fail with
+"address already in use".
+
+**Start-up order.** A process that connects waits for its router or channel
+(:func:`open_session`): a client retries ``zenoh.open`` with back-off, a peer
+waits for Zenoh's own retries to join it to someone, each logging one line per
+attempt (at most one every :data:`RETRY_LOG_INTERVAL_S`), for up to
+``[zenoh] connect_timeout_s``; then it gives up with one line. The processes of
+a run may so start in any order, the router last. A router never waits.
+
 Without ``--zenoh-config`` a process starts from the shipped example config of
 its mode (``config/zenoh/peer.json5``, ``client.json5`` or ``router.json5``,
 :data:`BASE_CONFIGS`) with its endpoints replaced, so the transport limits
@@ -22,9 +34,13 @@ place and hold for every process, with or without a file.
 from __future__ import annotations
 
 import json
+import logging
+import math
 import re
 import resource
 import socket
+import threading
+import time
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -32,11 +48,24 @@ from pathlib import Path
 import zenoh
 
 from tp_common.config import ZenohConfig
+from tp_common.ratelimit import LogThrottle
+
+log = logging.getLogger(__name__)
 
 #: The process that listens on the configured endpoint by default.
 HUB_ROLE = "channel"
 #: ``tp-router``: listens on the configured endpoint when it runs.
 ROUTER_ROLE = "router"
+#: A helper process a site starts (the camera's renderer): it connects where
+#: the site connects and listens nowhere, never on its parent's endpoint.
+HELPER_ROLE = "helper"
+#: The first wait between two attempts to reach the router or channel, and the
+#: longest (s): as the shipped configs' reconnection periods (``config/zenoh/``),
+#: so a router that comes up is joined within a second.
+RETRY_FIRST_S = 0.25
+RETRY_MAX_S = 1.0
+#: At most one "retrying" line per endpoint list in this interval (s).
+RETRY_LOG_INTERVAL_S = 5.0
 #: The shipped Zenoh config (in ``config/zenoh/``) a process of each mode starts
 #: from when no ``--zenoh-config`` is given.
 BASE_CONFIGS = {"peer": "peer.json5", "client": "client.json5", "router": "router.json5"}
@@ -44,6 +73,25 @@ BASE_CONFIGS = {"peer": "peer.json5", "client": "client.json5", "router": "route
 
 class SessionError(RuntimeError):
     """The Zenoh session could not be opened; ``str()`` is one clear line."""
+
+
+class SessionTimeoutError(SessionError):
+    """Nothing answered at the endpoints within ``[zenoh] connect_timeout_s``."""
+
+
+class SessionStoppedError(SessionError):
+    """The process was asked to stop while it waited for its router or channel."""
+
+
+#: Set once the process is asked to stop (:func:`stop_waiting`): a wait in
+#: :func:`open_session` ends at once. A signal is the whole process's, and so is this.
+_stopping = threading.Event()
+
+
+def stop_waiting() -> None:
+    """End any wait of :func:`open_session` for a router or channel, now and
+    later (from the SIGINT/SIGTERM handler of :class:`tp_common.cli.StopFlag`)."""
+    _stopping.set()
 
 
 @dataclass(frozen=True)
@@ -61,6 +109,8 @@ def endpoints_for(zcfg: ZenohConfig, role: str) -> Endpoints:
     the defaults; otherwise the hub (the channel, or ``tp-router`` when there is
     one) listens on ``zcfg.endpoint`` and every other process connects to it.
     """
+    if role == HELPER_ROLE:
+        return Endpoints(listen=(), connect=endpoints_for(zcfg, TOOL_ROLE).connect)
     if zcfg.mode == "client":
         # A client talks only to the router it connects to: listening would only
         # take the router's port on a shared host.
@@ -107,6 +157,8 @@ def build_zenoh_config(zcfg: ZenohConfig, role: str) -> zenoh.Config:
             _insert_endpoints(conf, "listen", zcfg.listen)
         if zcfg.connect:
             _insert_endpoints(conf, "connect", zcfg.connect)
+        if role == HELPER_ROLE:  # not even the file's own: they are its parent's
+            _insert_endpoints(conf, "listen", ())
     else:
         eps = endpoints_for(zcfg, role)
         _insert_endpoints(conf, "listen", eps.listen)
@@ -155,20 +207,147 @@ def _explain(msg: str, eps: Endpoints) -> str:
 
 
 def open_session(zcfg: ZenohConfig, role: str) -> zenoh.Session:
-    """Open the Zenoh session of a process of ``role``.
+    """Open the Zenoh session of a process of ``role``; wait for the router or
+    channel it connects to for up to ``zcfg.connect_timeout_s``.
+
+    A client whose router does not answer tries again, after 0.25 s, then
+    twice as long each time up to :data:`RETRY_MAX_S`. A peer's session opens
+    at once and Zenoh retries its connections itself; it is returned once it
+    has joined another session. Either logs each attempt (rate-limited).
 
     Raises
     ------
+    SessionTimeoutError
+        Nothing answered within ``connect_timeout_s`` (one clear line).
+    SessionStoppedError
+        :func:`stop_waiting` was called meanwhile (a SIGINT or SIGTERM).
     SessionError
         With one clear line (e.g. the port is already in use).
     """
     conf = build_zenoh_config(zcfg, role)
     if json.loads(conf.get_json("listen/endpoints")):
         raise_open_file_limit()
+    connect = tuple(json.loads(conf.get_json("connect/endpoints")))
+    waits = (
+        bool(connect)
+        and role != ROUTER_ROLE
+        and zcfg.mode != "router"
+        and zcfg.connect_timeout_s > 0
+    )
+    wait = _Wait(connect, zcfg.connect_timeout_s, role)
+    while True:
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            msg = _first_line(exc)
+            # A client (Zenoh's exit_on_failure) fails at once when no endpoint
+            # answers; any other error (a port in use, a bad file) is final.
+            if not (waits and msg.startswith("Unable to connect to any of")):
+                raise SessionError(_explain(msg, endpoints_for(zcfg, role))) from None
+            wait.pause()
+            continue
+        if zcfg.mode == "client" or not waits:
+            return session
+        try:
+            # A peer: Zenoh retries its connections in the background (the
+            # shipped configs' periods); return once one has joined.
+            wait.until_joined(session)
+        except SessionError:
+            session.close()
+            raise
+        return session
+
+
+class _Wait:
+    """The pauses between attempts to reach ``connect``, for up to ``timeout_s`` (s)."""
+
+    #: How often a peer looks whether Zenoh has joined it to someone (s).
+    POLL_S = 0.05
+
+    def __init__(self, connect: tuple[str, ...], timeout_s: float, role: str) -> None:
+        self._connect = connect
+        self._where = ", ".join(connect)
+        self._timeout_s = timeout_s
+        self._deadline = time.monotonic() + timeout_s
+        self._backoff_s = RETRY_FIRST_S
+        self._attempts = 0
+        # A helper's parent waits for the same endpoints, and says so for both.
+        self._level = logging.DEBUG if role == HELPER_ROLE else logging.INFO
+        self._throttle = LogThrottle(log, RETRY_LOG_INTERVAL_S)
+
+    def pause(self) -> None:
+        """After a failed attempt: log it, wait the next back-off.
+
+        Raises
+        ------
+        SessionTimeoutError, SessionStoppedError
+        """
+        self._sleep(self._attempt())
+
+    def until_joined(self, session: zenoh.Session) -> None:
+        """Until ``session`` has joined another (a peer or a router): poll it,
+        logging at the back-off's pace (Zenoh retries at about the same).
+
+        Raises
+        ------
+        SessionTimeoutError, SessionStoppedError
+        """
+        next_attempt = time.monotonic()
+        while not (session.info.peers_zid() or session.info.routers_zid()):
+            if time.monotonic() >= next_attempt:
+                next_attempt = time.monotonic() + self._attempt()
+            self._sleep(self.POLL_S)
+
+    def _attempt(self) -> float:
+        """Count and log an attempt; the back-off before the next one (s)."""
+        self._attempts += 1
+        now = time.monotonic()
+        left = self._deadline - now
+        more = "" if math.isinf(left) else f" for up to {max(0.0, left):.0f} s more"
+        self._throttle.log(
+            self._level, self._where, now,
+            "no router/channel at %s yet, retrying%s (attempt %d)",
+            self._where, more, self._attempts,
+        )  # fmt: skip
+        backoff = self._backoff_s
+        self._backoff_s = min(RETRY_MAX_S, 2.0 * backoff)
+        return backoff
+
+    def _sleep(self, pause_s: float) -> None:
+        remaining = self._deadline - time.monotonic()
+        if remaining <= 0:
+            raise SessionTimeoutError(self._gave_up())
+        if _stopping.wait(min(pause_s, remaining)):
+            raise SessionStoppedError(
+                f"stopped while waiting for a router/channel at {self._where}"
+            )
+
+    def _gave_up(self) -> str:
+        waited = f"{self._timeout_s:g} s ([zenoh] connect_timeout_s)"
+        up = [ep for ep in self._connect if _accepts_tcp(ep)]
+        if up:
+            return (
+                f"cannot open the Zenoh session: {', '.join(up)} accepts connections but "
+                f"not this session after {waited}: a certificate or access rule it "
+                'refuses, or too busy to admit it (docs/deploy.md, "When it does not connect")'
+            )
+        return f"no router/channel at {self._where} after {waited}: is it running?"
+
+
+def _accepts_tcp(endpoint: str) -> bool:
+    """Whether something accepts TCP connections at a ``tcp/`` or ``tls/`` endpoint.
+
+    Only once, when a wait gives up: to a TLS listener an abandoned connection
+    costs 100 ms of its accept loop (docs/deploy.md, "Transport limits").
+    """
+    m = re.fullmatch(r"(?:tcp|tls)/\[?([^\]]+?)\]?:(\d+)", endpoint.split("#")[0].split("?")[0])
+    if m is None:
+        return False
     try:
-        return zenoh.open(conf)
-    except zenoh.ZError as exc:
-        raise SessionError(_explain(_first_line(exc), endpoints_for(zcfg, role))) from None
+        with socket.create_connection((m.group(1), int(m.group(2))), timeout=0.5):
+            return True
+    except OSError:
+        return False
 
 
 #: The role of a session that is none of the run's processes (a tool, a test, a
@@ -176,11 +355,15 @@ def open_session(zcfg: ZenohConfig, role: str) -> zenoh.Session:
 TOOL_ROLE = "tool"
 
 
-def join(endpoint: str, mode: str = "peer", config_file: str = "") -> zenoh.Session:
+def join(
+    endpoint: str, mode: str = "peer", config_file: str = "", connect_timeout_s: float = 0.0
+) -> zenoh.Session:
     """A session of a tool, test or benchmark that joins the run at ``endpoint``
     (the channel's, or the router's in client mode), built as the run's own
     processes build theirs: the shipped config of ``mode`` (or ``config_file``,
-    e.g. a TLS identity's), multicast scouting off.
+    e.g. a TLS identity's), multicast scouting off. By default it does not wait
+    (:func:`open_session`): a client fails at once when the router does not
+    answer, a peer opens unconnected.
 
     Raises
     ------
@@ -195,6 +378,7 @@ def join(endpoint: str, mode: str = "peer", config_file: str = "") -> zenoh.Sess
         config_file=config_file,
         namespace="tp",
         robot_id="robot1",
+        connect_timeout_s=connect_timeout_s,
     )
     return open_session(zcfg, TOOL_ROLE)
 

@@ -18,6 +18,7 @@ from test_sensors import DT_S, _request
 from remote_site.camera import CameraWorker
 from remote_site.sim import RobotSim
 from tp_common.config import RunConfig, parse_config
+from tp_common.session import free_port
 from tp_common.wire import (
     CameraFrame,
     decode_camera,
@@ -108,6 +109,27 @@ def test_remote_process_publishes_its_sensors(tmp_path: Path, endpoint: str, pro
     assert stats["collisions"] == 0 and stats["odom_sent"] > 0
     assert set(stats["section_us"]) >= {"physics", "pose", "odom", "world", "camera"}
     assert "period error p50" in out and "collisions 0" in out and "camera" in out
+
+
+def test_a_fixed_listen_port_keeps_the_camera(tmp_path: Path, endpoint: str, procs: list) -> None:
+    """``--listen`` on a fixed port is the robot's own: the camera's child process
+    joins without listening there (it would fail with "address already in use")."""
+    cfg = write_config(tmp_path / "run.toml", f'[zenoh]\nendpoint = "{endpoint}"\n')
+    listen = f"tcp/127.0.0.1:{free_port()}"
+    with _listening(endpoint) as session:
+        probe = Probe(session)
+        remote = start("remote_site", "--config", str(cfg), "--listen", listen)
+        procs.append(remote)
+        deadline = time.monotonic() + 30.0
+        while probe.count("camera") < 3 and time.monotonic() < deadline and remote.poll() is None:
+            time.sleep(0.05)
+        remote.send_signal(signal.SIGINT)
+        _, err = remote.communicate(timeout=20)
+    assert remote.returncode == 0, err
+    assert probe.count("camera") >= 3, err
+    assert probe.count("pose") > 0
+    assert "address already in use" not in err.lower()
+    assert "renderer process ended" not in err
 
 
 def test_remote_without_a_camera(tmp_path: Path, endpoint: str, procs: list) -> None:

@@ -9,7 +9,13 @@ import pytest
 
 from tp_common.cli import add_common_args, load_run_config
 from tp_common.config import ConfigError, load_config, with_zenoh_overrides
-from tp_common.session import SessionError, build_zenoh_config, endpoints_for
+from tp_common.session import (
+    HELPER_ROLE,
+    Endpoints,
+    SessionError,
+    build_zenoh_config,
+    endpoints_for,
+)
 
 
 def test_hub_listens_and_sites_connect_by_default() -> None:
@@ -57,3 +63,24 @@ def test_zenoh_json5_file_is_the_base(tmp_path: Path) -> None:
     missing = with_zenoh_overrides(load_config(), {"config_file": str(tmp_path / "no.json5")}).zenoh
     with pytest.raises(SessionError, match="file not found"):
         build_zenoh_config(missing, "remote")
+
+
+def test_a_helper_never_listens_on_its_parents_endpoint(tmp_path: Path) -> None:
+    """The camera's child connects where the robot connects and listens nowhere:
+    not on a fixed ``--listen`` port, nor on one the robot's json5 file names."""
+    fixed = {"listen": ["tcp/127.0.0.1:17998"], "connect": ["tcp/127.0.0.1:7447"]}
+    for mode in ("peer", "client"):
+        z = with_zenoh_overrides(load_config(), {**fixed, "mode": mode}).zenoh
+        assert endpoints_for(z, HELPER_ROLE) == Endpoints(
+            listen=(), connect=("tcp/127.0.0.1:7447",)
+        )
+        conf = build_zenoh_config(z, HELPER_ROLE)
+        assert json.loads(conf.get_json("listen/endpoints")) == []
+        assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    f = tmp_path / "z.json5"
+    f.write_text('{ listen: { endpoints: ["tcp/127.0.0.1:17999"] },'
+                 ' connect: { endpoints: ["tcp/127.0.0.1:7447"] } }')  # fmt: skip
+    z = with_zenoh_overrides(load_config(), {"config_file": str(f)}).zenoh
+    conf = build_zenoh_config(z, HELPER_ROLE)
+    assert json.loads(conf.get_json("listen/endpoints")) == []
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
