@@ -21,6 +21,8 @@ def _operator(tmp_path: Path, ui_toml: str, *flags: str) -> subprocess.Completed
         f"""
 [zenoh]
 endpoint = "tcp/127.0.0.1:{free_port()}"
+# Nothing listens there: the operator goes on unconnected instead of waiting.
+connect_timeout_s = 0
 [operator]
 source = "web"
 out_dir = "{tmp_path / "runs"}"
