@@ -55,6 +55,7 @@ from operator_site.mcap_record import FILE_NAME as MCAP_FILE_NAME
 from operator_site.mcap_record import Frames, McapRecord
 from operator_site.metrics import format_table
 from operator_site.report import evaluate, percentiles, task_summary
+from operator_site.estop import EStopSender, declare_estop_publisher
 from operator_site.sources import CommandSource, EStopHold, WebSource, make_source
 from operator_site.views import Views
 from tp_common import jsonio
@@ -68,7 +69,6 @@ from tp_common.wire import (
     BadMessages,
     CameraFrame,
     CmdVel,
-    EStop,
     Keys,
     Pose,
     WireError,
@@ -77,7 +77,6 @@ from tp_common.wire import (
     decode_remote_stats,
     decode_truth,
     encode_cmd_vel,
-    encode_estop,
 )
 
 if TYPE_CHECKING:
@@ -385,38 +384,14 @@ def _sender() -> str:
     return f"operator-{os.getpid()}-{secrets.token_hex(4)}"
 
 
-class _EStops:
-    """The operator's e-stop messages: its sender id, ``seq`` counting up from 0
-    in the order they are sent (the robot orders them by it)."""
-
-    def __init__(self, pub: zenoh.Publisher, sender: str) -> None:
-        self._pub = pub
-        self._sender = sender
-        self._seq = 0
-        self._lock = threading.Lock()
-
-    def send(self, engage: bool) -> None:
-        """Publish an ENGAGE (``True``) or a CLEAR."""
-        with self._lock:
-            msg = EStop(self._seq, time.time_ns(), engage, self._sender)
-            self._seq += 1
-            self._pub.put(encode_estop(msg))
-        log.info("e-stop %s sent (seq %d)", "ENGAGE" if engage else "CLEAR", msg.seq)
-
-
 def _start_console(
     cfg: RunConfig, session: zenoh.Session, keys: Keys, sender: str, bad: BadMessages
 ) -> ConsoleServer:
     """Serve the browser console; print its address (one line, with the token)."""
     from operator_site.web.server import ConsoleServer  # aiohttp loads only when served
 
-    pub = session.declare_publisher(
-        keys.out(OPERATOR, "estop"),
-        congestion_control=zenoh.CongestionControl.BLOCK,
-        priority=zenoh.Priority.REAL_TIME,
-        express=True,
-    )
-    console = ConsoleServer(cfg, _EStops(pub, sender).send, bad)
+    estops = EStopSender(declare_estop_publisher(session, keys), sender)
+    console = ConsoleServer(cfg, estops.send, bad)
     print(f"operator console: {console.start()}", flush=True)
     return console
 

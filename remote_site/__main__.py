@@ -17,9 +17,16 @@ def _args(parser: argparse.ArgumentParser) -> None:
 
 
 def _work(cfg: RunConfig, args: argparse.Namespace, stop: StopFlag) -> int:
+    from remote_site.state import LatchStore, state_dir
+
+    # The latch is read before anything starts: a robot that cannot keep it does
+    # not run (ConfigError: one line, exit status 2), and one that was latched,
+    # or did not end cleanly, starts latched (remote_site/state.py).
+    store = LatchStore(state_dir(cfg))
+    boot = store.open()
     from remote_site.node import run_remote  # pybullet loads only when the robot runs
 
-    return run_remote(cfg, stop, sim_time=args.sim_time)
+    return run_remote(cfg, stop, store, boot, sim_time=args.sim_time)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -30,6 +30,7 @@ from remote_site.camera import CameraWorker
 from remote_site.loop import Outbox, RemoteLoop, make_sim
 from remote_site.ros2 import RosRobot
 from remote_site.safety import CommandGate
+from remote_site.state import Boot, LatchStore
 from tp_common.cli import StopFlag
 from tp_common.config import RunConfig
 from tp_common.session import open_session
@@ -177,17 +178,45 @@ def _run(
             pacing.wait()
 
 
-def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int:
+def run_remote(
+    cfg: RunConfig, stop: StopFlag, store: LatchStore, boot: Boot, *, sim_time: bool = False
+) -> int:
     """Run the robot until ``stop`` is set.
 
     Parameters
     ----------
+    store, boot : the robot's e-stop latch on disk, opened (:meth:`LatchStore.open`)
+        before anything else starts, and what it said; it is closed here.
     sim_time : step as fast as possible instead of in real time.
     """
     keys = Keys(cfg.zenoh.namespace, cfg.zenoh.robot_id)
     rc = cfg.remote
     bad = BadMessages(log)
-    gate = CommandGate(cfg.robot, rc.watchdog_timeout_s, bad, rc.max_command_age_s)
+    gate = CommandGate(
+        cfg.robot, rc.watchdog_timeout_s, bad, rc.max_command_age_s, on_latch=store.write
+    )
+    if boot.latched:
+        gate.hold_since(time.time_ns())
+        log.warning(
+            "e-stop: starting LATCHED because %s (%s); a CLEAR sent from now on "
+            "releases it (the console's CLEAR, or tp-estop clear)",
+            boot.why,
+            store.path,
+        )
+    clean = False
+    try:
+        _drive(cfg, keys, gate, bad, stop, sim_time)
+        clean = True
+    finally:
+        store.close(gate.estopped, clean=clean)
+    return 0
+
+
+def _drive(
+    cfg: RunConfig, keys: Keys, gate: CommandGate, bad: BadMessages, stop: StopFlag, sim_time: bool
+) -> None:
+    """Build the robot's world, its sessions and its camera, and run its loop."""
+    rc = cfg.remote
     with ExitStack() as stack:
         # The renderer process starts first: it boots while the world is built.
         camera = CameraWorker(cfg) if rc.camera_rate_hz > 0 else None
@@ -227,7 +256,6 @@ def run_remote(cfg: RunConfig, stop: StopFlag, *, sim_time: bool = False) -> int
         token.undeclare()
         for line in loop.report():
             print(line, flush=True)
-    return 0
 
 
 __all__ = ["CATCH_UP_S", "Sender", "run_remote"]

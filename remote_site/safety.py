@@ -14,7 +14,10 @@ Decisions made here:
   cannot block the real sender's commands.
 * Stale commands: a command whose ``stamp_ns`` is older than
   ``max_command_age_s`` (clocks synchronised; 0 turns the check off) is dropped
-  and counted: driving on a command that old is driving blind.
+  and counted: driving on a command that old is driving blind. So is one stamped
+  more than that *ahead* of the robot's clock: no synchronised clock is that far
+  ahead, and a stamp from the future would otherwise pass every later check (it
+  would even outlive an e-stop, being "newer" than the CLEAR that ends it).
 * Emergency stop (:class:`EStopLatch`): ``engage`` latches a stop that only an
   explicit ``clear`` releases; while latched the target is zero whatever
   arrives. A network that delays, reorders, duplicates or replays must never
@@ -35,6 +38,11 @@ Decisions made here:
     than; the robot stays latched while any remain.
   - Whatever cannot be decided keeps the robot latched: a CLEAR with no wall
     clock to check it against, a stamp out of range, an order in doubt.
+  - The latch survives a restart of the robot's process
+    (:mod:`remote_site.state`). A robot that starts latched (it was, or its last
+    run did not end cleanly) is held as if by an ENGAGE of no sender stamped at
+    its start (``hold_since``): only a CLEAR stamped after the start releases
+    it, so no CLEAR sent before the restart, replayed or delayed, can.
   - A clear does not resume motion by itself: commands stamped before the CLEAR
     that released the latch were sent while it held, and are dropped.
 * Per-sender state is bounded (:data:`MAX_SENDERS` ids, least recently used
@@ -44,7 +52,9 @@ Decisions made here:
   evicted holders' newest stamp is kept, and a CLEAR must be newer than it too.
 * Watchdog: no valid command for ``watchdog_timeout_s`` -> the target becomes
   zero and the robot brakes at its acceleration limits (the Beam driver and
-  twist_mux do the same with their command timeouts).
+  twist_mux do the same with their command timeouts). A robot held still by the
+  e-stop is not the watchdog's: when the latch clears, the wait for the next
+  command is not counted as a trip.
 * Limits: speed and acceleration are clamped to the robot's driver limits
   whatever is asked.
 * Absurd commands (|linear| > 100 m/s or |angular| > 100 rad/s) are refused,
@@ -57,6 +67,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from estimator.motion import ABSURD_ANGULAR_RADPS, ABSURD_LINEAR_MPS
@@ -106,8 +117,10 @@ class EStopLatch:
         self._max_age_ns = max_age_ns
         self._last_seq: LruDict[str, int] = LruDict(MAX_SENDERS)
         self._holders: LruDict[str, _Engage] = LruDict(MAX_SENDERS)
-        #: Newest stamp of the holders evicted to bound the memory (ns), or None.
-        self._evicted_stamp_ns: int | None = None
+        #: A CLEAR must be stamped after this to release the latch (ns), or None:
+        #: the newest stamp of the holders evicted to bound the memory, or the
+        #: start of a robot that came up latched (``hold_since``).
+        self._floor_stamp_ns: int | None = None
         #: Whether the stop is latched.
         self.latched = False
         #: Times the latch went from released to latched.
@@ -124,6 +137,18 @@ class EStopLatch:
             return None
         return self._clear(e, wall_ns)
 
+    def hold_since(self, stamp_ns: int) -> None:
+        """Latch as if by an ENGAGE of no sender stamped ``stamp_ns`` (ns): a robot
+        that starts latched is released only by a CLEAR stamped after its start."""
+        self._raise_floor(stamp_ns)
+        if not self.latched:
+            self.engagements += 1
+        self.latched = True
+
+    def _raise_floor(self, stamp_ns: int) -> None:
+        prior = self._floor_stamp_ns
+        self._floor_stamp_ns = stamp_ns if prior is None else max(prior, stamp_ns)
+
     @property
     def senders_tracked(self) -> int:
         """Sender ids kept: last e-stop seq and latch holders."""
@@ -139,9 +164,7 @@ class EStopLatch:
             held = _Engage(max(held.seq, e.seq), max(held.stamp_ns, e.stamp_ns))
         evicted = self._holders.put(e.sender, held)
         if evicted is not None:
-            stamp = evicted[1].stamp_ns
-            prior = self._evicted_stamp_ns
-            self._evicted_stamp_ns = stamp if prior is None else max(prior, stamp)
+            self._raise_floor(evicted[1].stamp_ns)
         if not self.latched:
             self.engagements += 1
         self.latched = True
@@ -162,10 +185,10 @@ class EStopLatch:
             newer = e.seq > held.seq if sender == e.sender else e.stamp_ns > held.stamp_ns
             if newer:
                 self._holders.pop(sender)
-        evicted = self._evicted_stamp_ns
-        if evicted is not None and e.stamp_ns > evicted:
-            self._evicted_stamp_ns = evicted = None
-        if len(self._holders) or evicted is not None:
+        floor = self._floor_stamp_ns
+        if floor is not None and e.stamp_ns > floor:
+            self._floor_stamp_ns = floor = None
+        if len(self._holders) or floor is not None:
             return "clear older than an engage"
         if self.latched:
             self.latched = False
@@ -183,6 +206,12 @@ class CommandGate:
     robot : limits of the robot.
     watchdog_timeout_s : brake when no valid command arrived for this long (s).
     bad : where refused commands are counted.
+    max_command_age_s : how old, or how far ahead of the robot's clock, a
+        command's stamp may be (s); 0 turns the check off.
+    on_latch : called with the latch's state whenever it changes (it saves the
+        latch across restarts, :mod:`remote_site.state`); calls are serialised,
+        and each passes the latch as it is when it runs, so the last one saved
+        is the latch's present state.
     """
 
     def __init__(
@@ -191,6 +220,7 @@ class CommandGate:
         watchdog_timeout_s: float,
         bad: BadMessages,
         max_command_age_s: float = 0.0,
+        on_latch: Callable[[bool], None] | None = None,
     ) -> None:
         self._timeout_s = watchdog_timeout_s
         self._max_age_ns = int(max_command_age_s * 1e9)
@@ -198,6 +228,8 @@ class CommandGate:
         self._log = LogThrottle(log)
         self._bad = bad
         self._lock = threading.Lock()
+        self._on_latch = on_latch
+        self._save_lock = threading.Lock()
         self._target: CmdVel | None = None
         self._last_rx_s = -math.inf
         # Forgetting a sender only makes its next command count as a new sender's.
@@ -219,6 +251,9 @@ class CommandGate:
         if self._max_age_ns > 0 and wall_ns is not None:
             if wall_ns - cmd.stamp_ns > self._max_age_ns:
                 self._bad.drop("cmd_vel", "stale")
+                return False
+            if cmd.stamp_ns - wall_ns > self._max_age_ns:
+                self._bad.drop("cmd_vel", "stamped in the future")
                 return False
         with self._lock:
             last = self._last_seq.get(cmd.sender)
@@ -261,10 +296,29 @@ class CommandGate:
                 "emergency stop cleared by %r",
                 req.sender,
             )
+        if now != was:
+            self._save_latch()
         if refused:
             self._bad.drop("estop", refused)
             return False
         return True
+
+    def hold_since(self, stamp_ns: int) -> None:
+        """Start latched: only a CLEAR stamped after ``stamp_ns`` (ns) releases
+        the robot (:meth:`EStopLatch.hold_since`)."""
+        with self._lock:
+            self._latch.hold_since(stamp_ns)
+        self._save_latch()
+
+    def _save_latch(self) -> None:
+        if self._on_latch is None:
+            return
+        # Serialised, and each call saves the latch as it is now: two changes
+        # racing on two threads cannot leave the older one on disk.
+        with self._save_lock:
+            with self._lock:
+                latched = self._latch.latched
+            self._on_latch(latched)
 
     @property
     def estopped(self) -> bool:
@@ -289,6 +343,9 @@ class CommandGate:
             fresh = now_s - self._last_rx_s <= self._timeout_s
             estop = self._latch.latched
         if estop:
+            # Held still by the e-stop, not by the watchdog: after the CLEAR the
+            # wait for the next command is no trip.
+            self._tripped = True
             want_v = want_w = 0.0
         elif fresh and target is not None:
             if self._tripped:
@@ -314,5 +371,6 @@ class CommandGate:
 
     @property
     def stopped_by_watchdog(self) -> bool:
-        """Whether the watchdog currently holds the target at zero."""
+        """Whether the target is held at zero for want of a command: by the
+        watchdog, or by the e-stop until a command follows its CLEAR."""
         return self._tripped

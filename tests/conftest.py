@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -101,6 +101,19 @@ class MachineStalls:
         return max((g for t, g in self.gaps if t > t0 and t - g < t1), default=0.0)
 
 
+def wait_until(
+    cond: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.02
+) -> None:
+    """Wait for ``cond()`` to be true, polling; fail naming ``what`` after ``timeout_s``."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(poll_s)
+
+
 def start(module: str, *args: str, cwd: Path | None = None) -> subprocess.Popen[str]:
     """Start one of the project's processes as ``python -m module``."""
     return subprocess.Popen(
@@ -116,6 +129,18 @@ def zenoh_client(endpoint: str) -> zenoh.Session:
     """A test session joined to the run at ``endpoint`` (a peer), built by the
     project's own session set-up, multicast scouting off."""
     return join(endpoint, "peer")
+
+
+@pytest.fixture(autouse=True)
+def robot_state_home(
+    tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch
+) -> Path:
+    """Each test's robots keep their e-stop latch (``remote_site/state.py``) in a
+    folder of the test's own: a robot a test killed starts latched, and must not
+    do so in the next test. Processes the test starts inherit the variable."""
+    home = tmp_path_factory.mktemp("state")
+    monkeypatch.setenv("XDG_STATE_HOME", str(home))
+    return home
 
 
 @pytest.fixture

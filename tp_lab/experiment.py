@@ -363,6 +363,9 @@ def _launch(
     table["remote"]["seed"] = int(seed)
     out_dir = workdir / name
     table["operator"]["out_dir"] = str(out_dir)
+    # Each run is a robot of its own: its e-stop latch (remote_site/state.py)
+    # is neither another run's nor the user's robot's.
+    table["remote"]["state_dir"] = str(workdir / f"{name}.robot-state")
     cfg_path = workdir / f"{name}.toml"
     cfg_path.write_text(_to_toml(table))
     proc = subprocess.run(

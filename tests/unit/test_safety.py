@@ -314,3 +314,89 @@ def test_per_sender_state_stays_bounded(robot: RobotConfig) -> None:
     assert gate.estopped
     assert gate.estop(EStop(2, NOW_NS + n, False, "op"), NOW_NS)
     assert not gate.estopped
+
+
+def test_a_robot_that_starts_latched_is_released_only_by_a_clear_after_its_start(
+    robot: RobotConfig,
+) -> None:
+    """``hold_since``: the latch of a restarted robot. No CLEAR stamped before the
+    restart (a replay, one delayed by the link, one of a sender the new process
+    has never seen) releases it; a fresh CLEAR stamped after the start does."""
+    gate, bad = _gate_with_age(robot)
+    gate.hold_since(NOW_NS)
+    assert gate.estopped and gate.estop_engagements == 1
+    for k, stamp in enumerate((NOW_NS - 500_000_000, NOW_NS - 1, NOW_NS)):
+        assert not gate.estop(EStop(100 + k, stamp, False, "op"), NOW_NS + 1_000)
+    assert gate.offer(CmdVel(0, NOW_NS + 2_000, 0.4, 0.0, "op"), 0.0, NOW_NS + 2_000)
+    assert gate.output(0.0, DT).linear_mps == 0.0
+    assert gate.estopped
+    assert bad.summary() == {"estop: clear older than an engage": 3}
+    assert gate.estop(EStop(0, NOW_NS + 3_000, False, "op2"), NOW_NS + 3_000)
+    assert not gate.estopped
+
+
+def _gate_with_age(
+    robot: RobotConfig, saved: list[bool] | None = None
+) -> tuple[CommandGate, BadMessages]:
+    bad = BadMessages(logging.getLogger("test"))
+    on_latch = None if saved is None else saved.append
+    return CommandGate(robot, WATCHDOG_S, bad, 1.0, on_latch=on_latch), bad
+
+
+def test_every_change_of_the_latch_is_saved_and_nothing_else(robot: RobotConfig) -> None:
+    saved: list[bool] = []
+    gate, _ = _gate_with_age(robot, saved)
+    gate.estop(EStop(0, NOW_NS, True, "op"), NOW_NS)
+    gate.estop(EStop(1, NOW_NS + 1, True, "op"), NOW_NS + 1)  # already latched
+    gate.estop(EStop(0, NOW_NS - 1, False, "op"), NOW_NS + 2)  # refused
+    gate.estop(EStop(2, NOW_NS + 3, False, "op"), NOW_NS + 3)
+    gate.hold_since(NOW_NS + 4)
+    assert saved == [True, False, True]
+
+
+def test_a_command_stamped_in_the_future_is_dropped_and_counted(robot: RobotConfig) -> None:
+    """A stamp 1e18 ns ahead once drove the robot; one 10 s ahead, sent while the
+    robot was latched, survived the CLEAR (it was "newer" than it)."""
+    gate, bad = _gate_with_age(robot)
+    for seq, ahead_ns in enumerate((10**18, 10 * SECOND_NS, 1_000_000_001)):
+        assert not gate.offer(CmdVel(seq, NOW_NS + ahead_ns, 0.4, 0.0, "op"), 0.0, NOW_NS)
+    assert gate.output(0.0, DT).linear_mps == 0.0
+    assert bad.summary() == {"cmd_vel: stamped in the future": 3}
+    # Within the bound (clocks synchronised to well under a second) it drives.
+    assert gate.offer(CmdVel(9, NOW_NS + 900_000_000, 0.4, 0.0, "op"), 0.0, NOW_NS)
+    assert gate.output(0.0, DT).linear_mps > 0.0
+    # Latched, then commands from 10 s ahead, then a CLEAR: they do not resume motion.
+    gate.estop(EStop(0, NOW_NS, True, "op"), NOW_NS)
+    assert not gate.offer(CmdVel(10, NOW_NS + 10 * SECOND_NS, 0.4, 0.0, "op"), 0.0, NOW_NS)
+    assert gate.estop(EStop(1, NOW_NS + 1, False, "op"), NOW_NS + 1)
+    assert gate.output(0.0, DT).linear_mps == 0.0
+
+
+def test_an_estop_and_its_clear_are_no_watchdog_trip(robot: RobotConfig) -> None:
+    """The normal procedure (drive, e-stop, clear, drive) must not look like a fault."""
+    gate, _ = _gate_with_age(robot)
+    t, seq = 0.0, 0
+
+    def drive(seconds: float, stamp_ns: int) -> None:
+        nonlocal t, seq
+        for _ in range(round(seconds / DT)):
+            gate.offer(CmdVel(seq, stamp_ns, 0.3, 0.0, "op"), t, stamp_ns)
+            gate.output(t, DT)
+            seq, t = seq + 1, t + DT
+
+    drive(0.5, NOW_NS)
+    gate.estop(EStop(0, NOW_NS, True, "op"), NOW_NS)
+    for _ in range(round(1.0 / DT)):  # latched for a second, no commands
+        gate.output(t, DT)
+        t += DT
+    gate.estop(EStop(1, NOW_NS + 1, False, "op"), NOW_NS + 1)
+    for _ in range(round(1.0 / DT)):  # cleared; the operator takes a second to drive
+        gate.output(t, DT)
+        t += DT
+    drive(0.5, NOW_NS + 2)
+    assert gate.watchdog_trips == 0
+    # The watchdog still counts a link that dies while driving.
+    for _ in range(round(1.0 / DT)):
+        gate.output(t, DT)
+        t += DT
+    assert gate.watchdog_trips == 1
