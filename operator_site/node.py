@@ -50,12 +50,13 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from operator_site.display import Display
+from operator_site.estop import EStopSender, declare_estop_publisher
 from operator_site.loop import SAMPLES_KEPT, Arrival, OperatorLoop, TickInput, TickOutput
 from operator_site.mcap_record import FILE_NAME as MCAP_FILE_NAME
 from operator_site.mcap_record import Frames, McapRecord
 from operator_site.metrics import format_table
-from operator_site.report import evaluate, percentiles, task_summary
-from operator_site.estop import EStopSender, declare_estop_publisher
+from operator_site.report import Evaluation, evaluate, percentiles, task_summary
+from operator_site.run_guard import METRICS_NAME, RunGuard
 from operator_site.sources import CommandSource, EStopHold, WebSource, make_source
 from operator_site.views import Views
 from tp_common import jsonio
@@ -63,6 +64,7 @@ from tp_common.cli import StopFlag
 from tp_common.config import RunConfig
 from tp_common.session import open_session
 from tp_common.timing import RateLoop
+from tp_common.tomlfile import config_text
 from tp_common.trajectory import write_trajectory
 from tp_common.wire import (
     OPERATOR,
@@ -86,6 +88,10 @@ log = logging.getLogger("tp-operator")
 
 #: How long to wait for the operator's renderer to come up (s).
 VIEWS_START_TIMEOUT_S = 30.0
+#: How often ``metrics.json`` is rewritten as a snapshot of the run so far (s).
+SNAPSHOT_PERIOD_S = 5.0
+#: The resolved configuration a run ran with, in its folder.
+CONFIG_NAME = "config.toml"
 
 
 @dataclass(frozen=True)
@@ -219,12 +225,6 @@ def _new_run_dir(out_dir: Path) -> Path:
     raise RuntimeError(f"cannot create a run directory in {out_dir}")
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def run_operator(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> int:
     """Drive the command source, estimate, display; print the error table at the end."""
     result = drive(cfg, stop, viewer=viewer)
@@ -296,6 +296,8 @@ class _Station:
         #: The commands' period: the loop's own.
         self.timing = RateLoop(command_rate_hz)
         self.wakes = 0
+        #: How long each metrics.json snapshot took (s).
+        self.snapshot_s: list[float] = []
         self.longest_wake_gap_s = 0.0
         self._last_wake_ns = 0
 
@@ -442,6 +444,9 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         if op.view_rate_hz > 0:
             views = Views(cfg)
         run_dir = _new_run_dir(Path(op.out_dir))
+        # Beside the run from its first instant: a crash leaves the folder readable.
+        guard = RunGuard(run_dir)
+        (run_dir / CONFIG_NAME).write_text(config_text(cfg))
         display = Display(run_dir / "operator.rrd", cfg.robot, cfg.remote.room, viewer)
         if op.record.mcap:
             ros2 = cfg.ros2
@@ -486,7 +491,9 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult 
         )  # fmt: skip
         if stop.is_set():
             log.info("stopped by %s after %d ticks", stop.signal_name or "request", loop.ticks)
-        return _finish(loop, station)
+        result = _finish(loop, station, "interrupted" if stop.is_set() else "completed")
+        guard.done()
+        return result
     finally:
         if record is not None:  # a run ended by an exception still finishes its file
             record.close()
@@ -549,14 +556,21 @@ def _first_pose(inbox: Inbox, stop: StopFlag, key: str, wait_s: float) -> Arriva
 def _run(loop: OperatorLoop, station: _Station, stop: StopFlag, fuse_interval_s: float) -> None:
     """Wake ``loop`` until it is finished or ``stop`` is set: at the next tick that
     sends or draws something, and when poses arrive (at most once a
-    ``fuse_interval_s``, so that a burst of poses is fused in one batch)."""
+    ``fuse_interval_s``, so that a burst of poses is fused in one batch). Every
+    :data:`SNAPSHOT_PERIOD_S`, right after a command went out (the most time
+    until the next is due), ``metrics.json`` is written as a snapshot."""
     wake = station.inbox.wake
     interval_ns = round(fuse_interval_s * 1e9)
+    next_snapshot_ns = time.time_ns() + round(SNAPSHOT_PERIOD_S * 1e9)
     while not stop.is_set():
         woke_ns = time.time_ns()
         wake.clear()  # what arrives from here on is drained now or wakes the next
-        if station.advance(loop, woke_ns).finished:
+        out = station.advance(loop, woke_ns)
+        if out.finished:
             break
+        if out.commands and woke_ns >= next_snapshot_ns:
+            next_snapshot_ns = woke_ns + round(SNAPSHOT_PERIOD_S * 1e9)
+            _snapshot(loop, station)
         due_ns = loop.next_due_ns()
         while (remaining := (due_ns - time.time_ns()) * 1e-9) > 0:
             if wake.wait(remaining):
@@ -566,15 +580,47 @@ def _run(loop: OperatorLoop, station: _Station, stop: StopFlag, fuse_interval_s:
                 break
 
 
-def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
-    """Errors against truth, the trajectory CSV and metrics.json of a run."""
-    cfg, link, timing = loop.cfg, loop.link, station.timing
+def _snapshot(loop: OperatorLoop, station: _Station) -> None:
+    """``metrics.json`` as the run stands now, marked ``"ended": "running"`` (the
+    run guard marks it ``crashed`` if the operator dies before its end)."""
+    t0 = time.perf_counter()
+    summary = _summary(loop, station, evaluate(loop), "running")
+    try:
+        jsonio.write_atomic(station.run_dir / METRICS_NAME, summary)
+    except OSError as exc:
+        log.warning("metrics.json: snapshot not written (%s)", exc)
+    station.snapshot_s.append(time.perf_counter() - t0)
+
+
+def _finish(loop: OperatorLoop, station: _Station, ended: str) -> RunResult:
+    """Errors against truth, the trajectory CSV and metrics.json of a run that
+    ``ended`` ("completed", or "interrupted" by a stop)."""
     ev = evaluate(loop)
     if ev.trajectory is not None:
         write_trajectory(station.run_dir / "trajectory.csv", ev.trajectory, ev.trajectory_t0_s)
+    summary = _summary(loop, station, ev, ended)
+    record = station.record
+    if record is not None:
+        summary["mcap"] = record.close()
+    metrics_path = station.run_dir / METRICS_NAME
+    jsonio.write_atomic(metrics_path, summary)
+    return RunResult(
+        station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary,
+        record.path if record is not None else None,
+    )  # fmt: skip
+
+
+def _summary(
+    loop: OperatorLoop, station: _Station, ev: Evaluation, ended: str
+) -> dict[str, object]:
+    """What ``metrics.json`` says of the run so far (docs/recording.md)."""
+    cfg, link, timing = loop.cfg, loop.link, station.timing
     p50, p99 = timing.percentiles_ms()
     views = station.views
     summary: dict[str, object] = {
+        # "completed", "interrupted" (stopped by a signal), "running" (a snapshot),
+        # or "crashed" (written by the run guard).
+        "ended": ended,
         "metrics": ev.metrics,
         "landing_rmse_mm": ev.landing_rmse_mm,
         "view_error": views.summary() if views is not None else {},
@@ -617,12 +663,9 @@ def _finish(loop: OperatorLoop, station: _Station) -> RunResult:
     task = task_summary(loop)
     if task is not None:
         summary["task"] = task
-    record = station.record
-    if record is not None:
-        summary["mcap"] = record.close()
-    metrics_path = station.run_dir / "metrics.json"
-    _write_atomic(metrics_path, jsonio.dumps(summary, indent=2))
-    return RunResult(
-        station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary,
-        record.path if record is not None else None,
-    )  # fmt: skip
+    if station.snapshot_s:
+        summary["snapshots"] = {
+            "n": len(station.snapshot_s),
+            "longest_ms": max(station.snapshot_s) * 1e3,
+        }
+    return summary

@@ -7,6 +7,7 @@ as the NIS of an estimator that has none) is written as ``null``, never as the
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 
@@ -26,3 +27,22 @@ def dumps(obj: Any, **kwargs: Any) -> str:
     import json
 
     return json.dumps(finite(obj), allow_nan=False, **kwargs)
+
+
+def write_atomic(path: Path, obj: Any) -> None:
+    """Write ``obj`` to ``path`` as :func:`dumps` does, atomically: a reader, or a
+    crash at any instant, finds the old file whole or the new one whole (a
+    temporary file beside it, fsync, rename). Durable once it returns."""
+    import os
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with tmp.open("w") as f:
+            f.write(dumps(obj, indent=2))
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

@@ -47,7 +47,7 @@ from operator_site.estimators import make_estimators, resolve_horizon
 from operator_site.metrics import pose_errors
 from operator_site.paths import raster_path
 from operator_site.shown import DISPLAYS
-from tp_common import jsonio
+from tp_common import jsonio, tomlfile
 from tp_common.cli import EXIT_USAGE
 from tp_common.config import (
     DISPLAY_MODES,
@@ -367,7 +367,7 @@ def _launch(
     # is neither another run's nor the user's robot's.
     table["remote"]["state_dir"] = str(workdir / f"{name}.robot-state")
     cfg_path = workdir / f"{name}.toml"
-    cfg_path.write_text(_to_toml(table))
+    cfg_path.write_text(tomlfile.dumps(table))
     proc = subprocess.run(
         [sys.executable, "-m", "tp_common.launch", "--config", str(cfg_path)],
         capture_output=True,
@@ -392,35 +392,6 @@ def run_live(
         if n in metrics and st.get("mean_nis") is not None:
             metrics[n]["mean_nis"] = st["mean_nis"]
     return metrics, run_dir / "trajectory.csv"
-
-
-def _toml_value(v: Any) -> str:
-    """A TOML value for a config value (number, bool, string, array, inline table)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, float):
-        return repr(v)
-    return json.dumps(v)  # ints; strings (JSON escapes are valid TOML basic strings)
-
-
-def _to_toml(table: dict[str, Any], prefix: str = "") -> str:
-    """A TOML text for a nested table of the run configuration's value types."""
-    lines, subs = [], []
-    for k, v in table.items():
-        if isinstance(v, dict):
-            subs.append((k, v))
-        else:
-            lines.append(f"{k} = {_toml_value(v)}")
-    out = ""
-    if lines:
-        out += (f"[{prefix}]\n" if prefix else "") + "\n".join(lines) + "\n\n"
-    for k, v in subs:
-        out += _to_toml(v, f"{prefix}.{k}" if prefix else k)
-    return out
 
 
 # -- aggregation and outputs ------------------------------------------------------------
