@@ -551,12 +551,19 @@ class ConsoleConfig:
     start_step: int
     #: Pages connected at once; more are refused.
     max_pages: int
+    #: Host names a page may reach the console by besides loopback's and the bind
+    #: address's (a TLS proxy's name); any other ``Host`` is refused (DNS rebinding).
+    allowed_hosts: tuple[str, ...] = ()
 
     def validate(self) -> None:
         try:
             split_bind(self.bind)
         except ValueError as exc:
             raise _FieldError("bind", str(exc)) from None
+        for name in self.allowed_hosts:
+            if not name or not all(c.isalnum() or c in "-." for c in name):
+                raise _FieldError("allowed_hosts", "must be host names without a port or "
+                                  "scheme, such as console.example.org")  # fmt: skip
         if self.image_format not in IMAGE_FORMATS:
             raise _FieldError("image_format", f"must be one of {', '.join(IMAGE_FORMATS)}")
         if not 1 <= self.jpeg_quality <= 95:

@@ -13,7 +13,15 @@ Decisions made here:
   nobody drives holds the controls; later pages watch until one takes control;
   the driver leaving leaves nobody driving (a page that watches takes control
   explicitly: nobody is handed the robot without asking). Every change of
-  driver is logged.
+  driver is logged, at most one line of each kind a second
+  (:data:`SEAT_LOG_INTERVAL_S`) with the count of those held back, and counted:
+  a page that takes control again and again cannot flood the log.
+* A request reaches the console only by one of its names
+  (:func:`host_allowed`): its ``Host`` is an IP address, ``localhost``, the
+  bind address or one of ``[operator.ui] allowed_hosts``. A page of another
+  site whose name the attacker points at the console's address (DNS
+  rebinding) sends its own name and is refused; no such page can send an IP
+  address as its host, so addresses need no list.
 * What a page is told is JSON with finite numbers only (a NaN, e.g. the loss
   before its window fills, goes as ``null``: JSON has no NaN), positions in
   metres to 0.1 mm, angles in radians, delays in ms.
@@ -21,10 +29,13 @@ Decisions made here:
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import logging
 import math
-from collections.abc import Mapping
+import re
+import time
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,12 +43,17 @@ import numpy as np
 
 from operator_site.loop import DisplayFrame
 from tp_common.config import RunConfig
+from tp_common.ratelimit import LogThrottle
 from tp_common.wire import WireError
 
 log = logging.getLogger("tp-operator")
 
 #: Longest message a page may send (bytes).
 MAX_MESSAGE_BYTES = 1024
+#: At most one log line of each kind of driver change this often (s).
+SEAT_LOG_INTERVAL_S = 1.0
+#: A ``Host`` header: a name or a bracketed IPv6 address, and a port.
+_HOST = re.compile(r"(?:\[([0-9A-Fa-f:.]+)\]|([A-Za-z0-9.-]+))(?::[0-9]{1,5})?")
 #: Image kinds of the binary frames (their first byte).
 IMAGE_KINDS = {"camera/delayed": 1, "camera/predicted": 2}
 
@@ -129,15 +145,47 @@ def parse_message(data: str | bytes) -> Message:
     return Take() if kind == "take" else Resume()
 
 
-class DriverSeat:
-    """Who drives: one page at a time, by page id; every change is logged."""
+def host_names(bind_host: str, allowed: Iterable[str]) -> frozenset[str]:
+    """The names a console bound to ``bind_host`` answers to besides IP addresses and
+    ``localhost``: the bind host and ``allowed`` (``[operator.ui] allowed_hosts``),
+    as :func:`host_allowed` compares them."""
+    return frozenset(n.lower().rstrip(".") for n in (bind_host, *allowed))
 
-    def __init__(self) -> None:
+
+def host_allowed(host: str, names: frozenset[str]) -> bool:
+    """Whether a request whose ``Host`` header is ``host`` (``name[:port]``) may reach
+    the console: an IP address, ``localhost``, or one of ``names``
+    (:func:`host_names`), case-insensitively, a trailing dot ignored."""
+    m = _HOST.fullmatch(host)
+    if m is None:
+        return False
+    try:
+        if m[1] is not None:  # [IPv6]
+            return ipaddress.ip_address(m[1]).version == 6
+        ipaddress.ip_address(m[2])
+        return True
+    except ValueError:
+        name = (m[2] or "").lower().rstrip(".")
+        return name == "localhost" or name in names
+
+
+class DriverSeat:
+    """Who drives: one page at a time, by page id; every change is logged (at most
+    one line of each kind every :data:`SEAT_LOG_INTERVAL_S`) and counted.
+
+    Parameters
+    ----------
+    clock : monotonic time (s), for the log's throttle.
+    """
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         #: The driving page's id, if any.
         self.driver: int | None = None
         self._names: dict[int, str] = {}
         #: Changes of driver so far.
         self.changes = 0
+        self._clock = clock
+        self._lines = LogThrottle(log, SEAT_LOG_INTERVAL_S)
 
     def name(self, page: int | None) -> str:
         """A page's name for logs and pages (``"nobody"`` for none)."""
@@ -147,16 +195,17 @@ class DriverSeat:
         """A page connected; whether it drives (nobody did)."""
         self._names[page] = name
         if self.driver is None:
-            self._set(page, f"console: {name} drives (the first page)")
+            self._set(page, "drives", f"console: {name} drives (the first page)")
             return True
-        log.info("console: %s watches (%s drives)", name, self.name(self.driver))
+        self._say("watches", f"console: {name} watches ({self.name(self.driver)} drives)")
         return False
 
     def leave(self, page: int) -> bool:
         """A page went away; whether it was the driver (nobody drives now)."""
         was = self.driver == page
         if was:
-            self._set(None, f"console: {self.name(page)}, the driver, left: nobody drives")
+            text = f"console: {self.name(page)}, the driver, left: nobody drives"
+            self._set(None, "left", text)
         self._names.pop(page, None)
         return was
 
@@ -164,13 +213,17 @@ class DriverSeat:
         """``page`` takes control; whether the driver changed."""
         if self.driver == page or page not in self._names:
             return False
-        self._set(page, f"console: {self.name(page)} took control from {self.name(self.driver)}")
+        text = f"console: {self.name(page)} took control from {self.name(self.driver)}"
+        self._set(page, "took", text)
         return True
 
-    def _set(self, page: int | None, text: str) -> None:
+    def _set(self, page: int | None, kind: str, text: str) -> None:
         self.driver = page
         self.changes += 1
-        log.info("%s", text)
+        self._say(kind, text)
+
+    def _say(self, kind: str, text: str) -> None:
+        self._lines.log(logging.INFO, kind, self._clock(), "%s", text)
 
 
 def _num(v: float, digits: int) -> float | None:
@@ -283,6 +336,7 @@ def event_message(text: str, level: str) -> str:
 __all__ = [
     "IMAGE_KINDS",
     "MAX_MESSAGE_BYTES",
+    "SEAT_LOG_INTERVAL_S",
     "Drive",
     "DriverSeat",
     "EStopRequest",
@@ -292,6 +346,8 @@ __all__ = [
     "Take",
     "event_message",
     "hello_message",
+    "host_allowed",
+    "host_names",
     "parse_message",
     "role_message",
     "state_message",

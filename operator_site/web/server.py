@@ -9,8 +9,11 @@ Decisions made here:
   reload works once the page has taken the token out of the address bar. No
   token: 401; a wrong one: 403; compared in constant time. A WebSocket from
   another origin is refused (403) even with the token. The token is all that
-  guards the console: it listens on loopback unless told otherwise
-  (docs/security.md).
+  guards the console: it listens on loopback unless told otherwise, and says
+  once, at start, when it does not (docs/security.md).
+* Before the token, the ``Host``: a request for a name that is not the
+  console's (:func:`control.host_allowed`; DNS rebinding) is refused with 421,
+  counted (``host_refused``) and warned about at most once a second.
 * The control loop never waits for the console: :meth:`ConsoleServer.publish`
   only stores references to what the loop produced (immutable frames and
   image bytes) in slots that hold the newest of each, and wakes the server's
@@ -36,6 +39,7 @@ from __future__ import annotations
 import asyncio
 import hmac
 import io
+import ipaddress
 import logging
 import secrets
 import struct
@@ -63,12 +67,14 @@ from operator_site.web.control import (
     Take,
     event_message,
     hello_message,
+    host_allowed,
+    host_names,
     parse_message,
     role_message,
     state_message,
 )
 from tp_common.config import ConfigError, RunConfig
-from tp_common.ratelimit import TokenBucket
+from tp_common.ratelimit import LogThrottle, TokenBucket
 from tp_common.wire import BadMessages, RemoteStats, WireError
 
 log = logging.getLogger("tp-operator")
@@ -92,6 +98,9 @@ START_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 5.0
 #: How long the pages are given to answer the server's close (s).
 CLOSE_TIMEOUT_S = 1.0
+#: At most one log line of each kind a page can cause this often (s): a token
+#: holder cannot flood the operator's log (the counts say how many there were).
+LOG_INTERVAL_S = 1.0
 #: Headers of every response: nothing from elsewhere, no framing, no token in
 #: a Referer (the rerun link leaves the page), nothing cached.
 SECURITY_HEADERS = {
@@ -116,6 +125,14 @@ def _frame_error(exc: BaseException | None) -> str:
     if isinstance(exc, WebSocketError) and exc.code == WSCloseCode.MESSAGE_TOO_BIG:
         return "message too long"
     return "bad WebSocket frame"
+
+
+def _loopback(host: str) -> bool:
+    """Whether the address ``host`` a socket is bound to is a loopback one."""
+    try:
+        return ipaddress.ip_address(host.split("%")[0]).is_loopback
+    except ValueError:
+        return False
 
 
 def _resolve(future: asyncio.Future[None]) -> None:
@@ -158,6 +175,8 @@ class ConsoleServer:
         self.viewer_url = ""
         self._static = _load_static()
         self._cookie = "tp_console"
+        self._hosts = host_names(self._ui.host, self._ui.allowed_hosts)
+        self._lines = LogThrottle(log, LOG_INTERVAL_S)
         self._seat = DriverSeat()
         self._pages: dict[int, _Page] = {}
         self._next_page = 1
@@ -173,7 +192,8 @@ class ConsoleServer:
         self._sent_images: dict[str, Image] = {}
         self._cmd = (0.0, 0.0)
         self._robot: tuple[RemoteStats, float] | None = None
-        self.counts = {"pages": 0, "estop_engaged": 0, "estop_cleared": 0, "states_sent": 0}
+        self.counts = {"pages": 0, "estop_engaged": 0, "estop_cleared": 0, "states_sent": 0,
+                       "host_refused": 0}  # fmt: skip
         self._aio: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Future[None] | None = None
         self._started = threading.Event()
@@ -265,7 +285,9 @@ class ConsoleServer:
             aio.close()
 
     async def _serve(self, aio: asyncio.AbstractEventLoop) -> None:
-        app = web.Application(middlewares=[self._auth], client_max_size=MAX_MESSAGE_BYTES)
+        app = web.Application(
+            middlewares=[self._host, self._auth], client_max_size=MAX_MESSAGE_BYTES
+        )
         app.router.add_get("/ws", self._socket)
         for path in STATIC_FILES:
             app.router.add_get(path, self._file)
@@ -275,6 +297,13 @@ class ConsoleServer:
         try:
             await web.TCPSite(runner, self._ui.host, self._ui.port).start()
             host, port = runner.addresses[0][:2]
+            exposed = [a[0] for a in runner.addresses if not _loopback(a[0])]
+            if exposed:
+                log.warning(
+                    "console: listening on %s, not on loopback: plain HTTP, the token "
+                    "crosses that network in clear; keep it on loopback and use an SSH "
+                    "tunnel or a TLS proxy (docs/security.md)", ", ".join(exposed),
+                )  # fmt: skip
             shown = f"[{host}]" if ":" in host else host
             self.url = f"http://{shown}:{port}/?token={self.token}"
             # Browsers keep cookies per host, not per port: one name per console.
@@ -290,6 +319,19 @@ class ConsoleServer:
                                    timeout=CLOSE_TIMEOUT_S)  # fmt: skip
         finally:
             await runner.cleanup()
+
+    @web.middleware
+    async def _host(self, request: web.Request, handler: Any) -> web.StreamResponse:
+        host = request.host
+        if not host_allowed(host, self._hosts):
+            self.counts["host_refused"] += 1
+            self._lines.log(
+                logging.WARNING, "host", time.monotonic(),
+                "console: refused a request for host %r from %s: not a name of this console "
+                "([operator.ui] allowed_hosts)", host[:100], request.remote,
+            )  # fmt: skip
+            raise web.HTTPMisdirectedRequest(text="not a name of this console\n")
+        return await handler(request)
 
     @web.middleware
     async def _auth(self, request: web.Request, handler: Any) -> web.StreamResponse:
@@ -491,7 +533,9 @@ class ConsoleServer:
                 self._web.step_speed(msg.delta)
         elif isinstance(msg, Resume) and self._hold is not None:
             self._hold.resume()
-            log.info("console: %s resumed the %s source", page.name, self._hold.name)
+            self._lines.log(logging.INFO, "resume", time.monotonic(),
+                            "console: %s resumed the %s source", page.name,
+                            self._hold.name)  # fmt: skip
 
     def _set_estop(self, page: _Page, engage: bool) -> None:
         """Engage or clear the e-stop for ``page``: the message out, the source
@@ -505,7 +549,8 @@ class ConsoleServer:
         self._stop_web()
         self.counts["estop_engaged" if engage else "estop_cleared"] += 1
         what = "ENGAGED" if engage else "cleared"
-        log.warning("console: e-stop %s by %s", what, page.name)
+        self._lines.log(logging.WARNING, f"e-stop {what}", time.monotonic(),
+                        "console: e-stop %s by %s", what, page.name)  # fmt: skip
         after = "" if engage else ": press a key to drive again"
         self._event(f"e-stop {what} by {page.name}{after}", "WARN" if engage else "INFO")
 

@@ -324,3 +324,101 @@ def test_closing_the_console_closes_the_pages(console) -> None:
 
     assert asyncio.run(go()) == 1001
     assert dataclasses.is_dataclass(_cfg().operator.ui)
+
+
+def _port(server: ConsoleServer) -> int:
+    return int(_base(server).rstrip("/").rsplit(":", 1)[1])
+
+
+def test_a_request_for_a_name_not_the_consoles_is_refused_and_counted(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """DNS rebinding: a page of another site whose name now points at 127.0.0.1
+    sends its own name as the host. Refused with 421, token or not, and counted;
+    the warning is not repeated for each. Addresses, localhost and the
+    configured names (a TLS proxy's) reach the console."""
+    caplog.set_level("WARNING", logger="tp-operator")
+    cfg = _cfg(allowed_hosts=["console.example.org"])
+    server = ConsoleServer(cfg, Estops().send, BadMessages(logging.getLogger("test-console")))
+    server.start()
+    port = _port(server)
+    ws = ws_url(server.url)
+
+    async def go() -> None:
+        async with aiohttp.ClientSession() as s:
+            for host in ("evil.example", f"evil.example:{port}", f"localhost.evil.example:{port}"):
+                async with s.get(server.url, headers={"Host": host}) as r:
+                    assert r.status == 421, host
+                async with s.get(_base(server), headers={"Host": host}) as r:  # no token
+                    assert r.status == 421, host
+                with pytest.raises(aiohttp.WSServerHandshakeError) as exc:
+                    await s.ws_connect(ws, headers={"Host": host}, origin=f"http://{host}")
+                assert exc.value.status == 421
+            for host in (f"localhost:{port}", f"127.0.0.1:{port}", "console.example.org"):
+                async with s.get(server.url, headers={"Host": host}) as r:
+                    assert r.status == 200, host
+            # Through a TLS proxy of that name: the page's WebSocket is let in.
+            page = await s.ws_connect(ws, headers={"Host": "console.example.org"},
+                                      origin="https://console.example.org")  # fmt: skip
+            assert (await _receive(page, "hello"))["type"] == "hello"
+            await page.close()
+
+    t0 = time.monotonic()
+    try:
+        asyncio.run(go())
+    finally:
+        server.close()
+    assert server.summary()["host_refused"] == 9
+    lines = [r for r in caplog.records if "refused a request for host" in r.getMessage()]
+    assert 1 <= len(lines) <= 1 + (time.monotonic() - t0), [r.getMessage() for r in lines]
+
+
+@pytest.mark.parametrize(("bind", "warned"), [("0.0.0.0:0", True), ("127.0.0.1:0", False)])
+def test_a_console_off_loopback_says_so_once_at_start(
+    caplog: pytest.LogCaptureFixture, bind: str, warned: bool
+) -> None:
+    caplog.set_level("WARNING", logger="tp-operator")
+    server = ConsoleServer(_cfg(bind=bind), Estops().send, BadMessages(logging.getLogger("t")))
+    server.start()
+    server.close()
+    lines = [r.getMessage() for r in caplog.records if "not on loopback" in r.getMessage()]
+    assert len(lines) == (1 if warned else 0), lines
+    if warned:
+        assert lines[0].startswith("console: listening on 0.0.0.0, not on loopback: plain HTTP")
+
+
+def test_a_token_holder_cannot_flood_the_log(console, caplog: pytest.LogCaptureFixture) -> None:
+    """Two pages take control from each other, and engage the e-stop, as fast as
+    their rate limit lets them: every change is counted, the log gets at most a
+    line of each kind a second."""
+    server = console[0]
+    caplog.set_level("INFO", logger="tp-operator")
+    url = ws_url(server.url)
+
+    async def go() -> None:
+        async with aiohttp.ClientSession() as s:
+            a = await s.ws_connect(url)
+            await _receive(a, "role", driving=True)
+            b = await s.ws_connect(url)
+            await _receive(b, "role", driving=False)
+            for _ in range(20):
+                await b.send_json({"type": "take"})
+                await _receive(b, "role", driving=True)
+                await a.send_json({"type": "take"})
+                await _receive(a, "role", driving=True)
+            for _ in range(40):
+                await b.send_json({"type": "estop", "engage": True})
+            await asyncio.sleep(0.2)
+            await a.close()
+            await b.close()
+
+    t0 = time.monotonic()
+    asyncio.run(go())
+    allowed = 2 + (time.monotonic() - t0)  # a line of each kind a second, and the first
+    texts = [r.getMessage() for r in caplog.records]
+    took = [t for t in texts if "took control" in t]
+    engaged = [t for t in texts if "e-stop ENGAGED by" in t]
+    summary = server.summary()
+    # The first page, 40 takes, the driver leaving.
+    assert summary["driver_changes"] == 42 and summary["estop_engaged"] >= 20, summary
+    assert 1 <= len(took) <= allowed and 1 <= len(engaged) <= allowed, (took, engaged)

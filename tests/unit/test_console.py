@@ -16,6 +16,7 @@ from operator_site.loop import DisplayFrame, LinkStatus, TickOutput
 from operator_site.sources import EStopHold, PathSource, WebSource, make_source
 from operator_site.web.control import (
     MAX_MESSAGE_BYTES,
+    SEAT_LOG_INTERVAL_S,
     Drive,
     DriverSeat,
     EStopRequest,
@@ -23,6 +24,8 @@ from operator_site.web.control import (
     Speed,
     Take,
     hello_message,
+    host_allowed,
+    host_names,
     parse_message,
     state_message,
 )
@@ -92,7 +95,8 @@ def test_parse_message_refuses_bad_messages_with_a_reason(text: str, reason: str
 def test_the_first_page_drives_later_ones_watch_and_changes_are_logged(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    seat = DriverSeat()
+    clock = Clock()
+    seat = DriverSeat(clock=clock)
     caplog.set_level("INFO", logger="tp-operator")
     assert seat.join(1, "page 1") is True
     assert seat.join(2, "page 2") is False
@@ -103,6 +107,7 @@ def test_the_first_page_drives_later_ones_watch_and_changes_are_logged(
     assert seat.leave(1) is False  # a watcher leaving changes nothing
     assert seat.leave(2) is True
     assert seat.driver is None
+    clock.t += SEAT_LOG_INTERVAL_S  # a second page to drive first within 1 s is held back
     assert seat.join(3, "page 3") is True  # nobody drove: the new page does
     assert seat.take(9) is False  # not a page
     assert seat.changes == 4
@@ -111,6 +116,52 @@ def test_the_first_page_drives_later_ones_watch_and_changes_are_logged(
     assert "page 2 took control from page 1" in text
     assert "page 2, the driver, left: nobody drives" in text
     assert "page 3 drives" in text
+
+
+def test_taking_control_again_and_again_cannot_flood_the_log(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Two pages of a token holder take control from each other 1,000 times in a
+    second: every change counts, but the log gets one line of it, and the next
+    line a second later says how many were held back."""
+    clock = Clock()
+    seat = DriverSeat(clock=clock)
+    caplog.set_level("INFO", logger="tp-operator")
+    seat.join(1, "page 1")
+    seat.join(2, "page 2")
+    caplog.clear()
+    for i in range(1000):
+        clock.t += 0.5e-3
+        assert seat.take(2 if i % 2 == 0 else 1)
+    assert seat.changes == 1001 and seat.driver == 1
+    lines = [r.getMessage() for r in caplog.records if "took control" in r.getMessage()]
+    assert lines == ["console: page 2 took control from page 1"]
+    clock.t += SEAT_LOG_INTERVAL_S
+    assert seat.take(2)
+    last = caplog.records[-1].getMessage()
+    assert last == "console: page 2 took control from page 1 (999 more like it held back)"
+    # Other kinds of change are not held back by the flood of one kind.
+    assert seat.leave(2) and "page 2, the driver, left" in caplog.records[-1].getMessage()
+
+
+# -- which host a request may name ---------------------------------------------------------
+
+
+def test_a_request_reaches_the_console_only_by_one_of_its_names() -> None:
+    """DNS rebinding: a page of another site, its name pointed at the console's
+    address, sends its own name as the host, and is refused; addresses, localhost,
+    the bind address and the configured names reach it."""
+    names = host_names("operator-host.lan", ("Console.Example.org",))
+    for ok in ("127.0.0.1:8080", "127.0.0.1", "10.1.2.3:8080", "[::1]:8080", "[fe80::1]",
+               "localhost:8080", "LOCALHOST", "localhost.:8080", "operator-host.lan:8080",
+               "console.example.org", "CONSOLE.EXAMPLE.ORG.:443"):  # fmt: skip
+        assert host_allowed(ok, names), ok
+    for bad in ("evil.example", "evil.example:8080", "localhost.evil.example:8080",
+                "127.0.0.1.evil.example", "sub.console.example.org", "", ":8080",
+                "user@127.0.0.1", "127.0.0.1:8080/x", "[::1", "[zz]:80", "[1.2.3.4]",
+                "::1", "a b"):  # fmt: skip
+        assert not host_allowed(bad, names), bad
+    assert not host_allowed("operator-host.lan", host_names("127.0.0.1", ()))
 
 
 # -- the web source -----------------------------------------------------------------------
@@ -248,6 +299,10 @@ def test_split_bind() -> None:
         ({"start_step": 4}, "operator.ui.start_step"),
         ({"max_pages": 0}, "operator.ui.max_pages"),
         ({"enabled": "yes"}, "operator.ui.enabled"),
+        ({"allowed_hosts": "console.example.org"}, "operator.ui.allowed_hosts"),
+        ({"allowed_hosts": ["https://console.example.org"]}, "operator.ui.allowed_hosts"),
+        ({"allowed_hosts": ["console.example.org:443"]}, "operator.ui.allowed_hosts"),
+        ({"allowed_hosts": [""]}, "operator.ui.allowed_hosts"),
         ({"colour": "red"}, "operator.ui.colour"),
     ],
 )
