@@ -10,8 +10,8 @@ The tests come in three layers, one folder and one marker each (registered in
 * ``process/``: the real console scripts as subprocesses, ended with SIGINT;
 * ``browser/``: the browser console in a real headless Chromium (driven by
   Playwright) against the real processes; skipped, loudly, without Chromium;
-* ``soak/``: no sockets or subprocesses either, but long (a million steps):
-  kept out of the unit layer's inner loop.
+* ``soak/``: long runs: the numerics over a million steps, and the real
+  processes under faults for minutes (``TP_SOAK_S``, tests/soak/test_fault_soak.py).
 
 A test module of one layer may import helpers from a module of a lower one (the
 layer folders are on ``sys.path``; module names are unique across them).
