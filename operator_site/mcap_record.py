@@ -72,6 +72,7 @@ from mcap.records import Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from tp_common.children import die_with_parent, end_after_parent
 from tp_common.cpu import unpin_child
 from tp_common.ros2 import messages as m
 from tp_common.wire import CameraFrame, CmdVel, Pose
@@ -90,6 +91,8 @@ DRAIN_PERIOD_S = 0.1
 #: How long the writer process may take to start, and to end once told (s).
 CHILD_START_TIMEOUT_S = 30.0
 CHILD_STOP_TIMEOUT_S = 10.0
+#: How long the writer may take to finish the file once the operator has ended (s).
+WRITER_GRACE_S = 30.0
 #: The writer process's nice value: below the operator's loop.
 WRITER_NICE = 10
 #: Queued messages at most (about 30 s of a run's messages at the default rates).
@@ -374,6 +377,7 @@ class McapRecord:
             [sys.executable, "-m", __name__, str(theirs.fileno())],
             pass_fds=(theirs.fileno(),),
             stdin=subprocess.DEVNULL,
+            preexec_fn=die_with_parent(),
         )
         theirs.close()
         conn = Connection(mine.detach())
@@ -462,6 +466,10 @@ def serve(conn: Connection) -> None:
     # ended it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # Nor does the SIGTERM the operator's end sends it (tp_common/children.py):
+    # the end of its input does. Should finishing the file hang, this ends it
+    # WRITER_GRACE_S after the operator.
+    end_after_parent(WRITER_GRACE_S)
     # Below the operator when the two compete for a core. Not SCHED_IDLE, as the
     # renderer: a starved writer would drop the run's messages, not just frames.
     os.nice(WRITER_NICE)

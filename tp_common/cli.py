@@ -18,6 +18,7 @@ from typing import Any
 
 from threadpoolctl import threadpool_limits
 
+from tp_common.children import end_after_parent
 from tp_common.config import (
     ZENOH_MODES,
     ConfigError,
@@ -174,6 +175,8 @@ def run_main(
         extra_args(parser)
     args = parser.parse_args(argv)
     setup_logging(prog, args.verbose)
+    # Started by tp-launch: not running on for long once it has gone.
+    end_after_parent()
     # Every process of a run is a loop that must wake on time (tp_common/cpu.py).
     short_slices()
     if args.cpu is not None:

@@ -4,6 +4,9 @@ Starts the channel, the remote site and the operator with the same flags;
 forwards SIGINT/SIGTERM to all of them; when the operator finishes its run (or
 any process ends), asks the others to stop with SIGINT; reports every exit code.
 Each process keeps to one CPU unless ``--no-pin`` (:mod:`tp_common.cpu`).
+A launcher that is killed outright takes its processes with it: each gets
+SIGTERM the moment it ends, and ends itself with SIGKILL if it still runs
+:data:`STOP_TIMEOUT_S` later (:mod:`tp_common.children`).
 """
 
 from __future__ import annotations
@@ -17,15 +20,16 @@ import time
 from collections.abc import Sequence
 from typing import IO
 
-from tp_common import cpu
+from tp_common import children, cpu
 from tp_common.cli import EXIT_USAGE, add_common_args, common_argv, load_run_config
-from tp_common.config import ConfigError
+from tp_common.config import ConfigError, check_operator_files
 
 #: Processes in start order: (name, module).
 PROCESSES = (("channel", "channel"), ("remote", "remote_site"), ("operator", "operator_site"))
 #: How long a process may take to stop after SIGINT before it is killed (s).
-STOP_TIMEOUT_S = 10.0
-#: How long the channel may take to come up before the run is given up (s).
+STOP_TIMEOUT_S = children.STOP_GRACE_S
+#: How long the channel may take to come up before the run is given up (s),
+#: beyond the time it may wait for its router (``[zenoh] connect_timeout_s``).
 CHANNEL_START_TIMEOUT_S = 60.0
 #: What the channel logs once its session is open and it forwards.
 CHANNEL_READY = b" forwarding "
@@ -51,14 +55,13 @@ def _stop(
             p.send_signal(sig)
 
 
-def _channel_up(channel: subprocess.Popen[bytes], signalled: set[str]) -> bool:
+def _channel_up(channel: subprocess.Popen[bytes], signalled: set[str], timeout_s: float) -> bool:
     """Wait until the channel forwards; False if it ended first, the launcher
-    was asked to stop, or it took longer than :data:`CHANNEL_START_TIMEOUT_S`
-    (then it is stopped)."""
+    was asked to stop, or it took longer than ``timeout_s`` (then it is stopped)."""
     ready = threading.Event()
     assert channel.stderr is not None
     threading.Thread(target=_relay, args=(channel.stderr, ready), daemon=True).start()
-    deadline = time.monotonic() + CHANNEL_START_TIMEOUT_S
+    deadline = time.monotonic() + timeout_s
     while not ready.wait(0.05):
         if channel.poll() is not None or signalled:
             return False
@@ -68,10 +71,14 @@ def _channel_up(channel: subprocess.Popen[bytes], signalled: set[str]) -> bool:
     return True
 
 
-def launch(argv_common: list[str], viewer: str, pin: bool = True) -> int:
+def launch(
+    argv_common: list[str], viewer: str, pin: bool = True, connect_timeout_s: float = 0.0
+) -> int:
     """Run the three processes to completion; return the launcher's exit status.
 
     ``pin``: keep each process on a CPU (:func:`tp_common.cpu.plan`).
+    ``connect_timeout_s``: how long the channel may wait for its router (s),
+    on top of :data:`CHANNEL_START_TIMEOUT_S`.
     """
     procs: dict[str, subprocess.Popen[bytes]] = {}
     cpus = cpu.plan([n for n, _ in PROCESSES], cpu.allowed()) if pin else {}
@@ -88,12 +95,15 @@ def launch(argv_common: list[str], viewer: str, pin: bool = True) -> int:
             extra += ["--cpu", str(cpus[name])]
         first = name == "channel"
         # Each child in its own session: a Ctrl-C reaches them once, from here.
+        # Started from this, the main thread: the children die with the launcher.
         procs[name] = subprocess.Popen(
             [sys.executable, "-m", module, *argv_common, *extra],
             start_new_session=True,
             stderr=subprocess.PIPE if first else None,
+            preexec_fn=children.die_with_parent(),
         )
-        if first and not _channel_up(procs[name], signalled):
+        channel_timeout_s = CHANNEL_START_TIMEOUT_S + connect_timeout_s
+        if first and not _channel_up(procs[name], signalled, channel_timeout_s):
             # Without their own channel the robot and the operator would join
             # whatever else listens there (another run's channel: its robot).
             code = procs[name].wait()
@@ -141,11 +151,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        load_run_config(args)  # refuse a bad config before starting anything
+        cfg = load_run_config(args)  # refuse a bad config before starting anything
+        check_operator_files(cfg)
     except ConfigError as exc:
         print(f"tp-launch: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    return launch(common_argv(args), args.viewer, pin=not args.no_pin)
+    return launch(
+        common_argv(args),
+        args.viewer,
+        pin=not args.no_pin,
+        connect_timeout_s=cfg.zenoh.connect_timeout_s,
+    )
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
+from tp_common.children import die_with_parent
 from tp_common.config import RemoteConfig, RunConfig
 from tp_common.cpu import unpin_child
 from tp_common.model.room import World
@@ -212,6 +213,9 @@ class RenderWorker:
         The run: camera settings and the room (the child builds its own copy of
         it), and whatever the child's sink needs.
 
+    Make it in a thread that lives as long as the worker (the main thread):
+    the child ends when the thread that started it ends.
+
     Attributes
     ----------
     frames, skipped : int
@@ -227,12 +231,14 @@ class RenderWorker:
         # A fresh interpreter, not a fork: nothing is inherited from a parent that
         # has pybullet clients and Zenoh's threads, and unlike multiprocessing's
         # "spawn" it does not re-import the parent's main module. The two talk
-        # over a private socket pair.
+        # over a private socket pair. It gets SIGTERM when this thread ends
+        # (tp_common/children.py): a parent killed outright leaves no renderer.
         mine, theirs = socket.socketpair()
         self._proc = subprocess.Popen(
             [sys.executable, "-m", self.CHILD_MODULE, str(theirs.fileno())],
             pass_fds=(theirs.fileno(),),
             stdin=subprocess.DEVNULL,
+            preexec_fn=die_with_parent(),
         )
         theirs.close()
         self._conn = Connection(mine.detach())
