@@ -20,6 +20,11 @@ Entities (REP 103 axes, metres, seconds of run time on the ``time`` timeline):
 * ``status``: the link state (robot alive, feedback age, stale warning);
   ``events``: link and robot events as a log.
 
+Live, ``--viewer web`` serves rerun's web viewer on loopback unless told
+otherwise (:mod:`operator_site.web_viewer`: the gRPC server here, the page in a
+child process). A viewer that cannot listen costs the run its viewer only: it
+is warned about, and the ``.rrd`` is written as ever.
+
 Logging must not steal the estimator's time: a ``rr.log`` costs about 0.1 to
 0.4 ms. The display is logged at the display rate, the plots are buffered and
 sent as columns, and each frame is split into small pieces of which the
@@ -29,6 +34,7 @@ more than one or two rerun calls.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from collections.abc import Callable
@@ -38,7 +44,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from tp_common.config import RobotConfig, RoomConfig
+from operator_site.web_viewer import PageServer, WebViewer
+from tp_common.config import ConfigError, RobotConfig, RoomConfig
+
+log = logging.getLogger("tp-operator")
 
 #: Colours of the poses on the display.
 COLORS: dict[str, tuple[int, int, int]] = {
@@ -139,10 +148,10 @@ class Display:
     rrd_path : file the recording is saved to.
     robot : robot dimensions, to draw it.
     room : the known room, drawn in the top view.
-    viewer : ``"none"``, ``"spawn"`` (start a native viewer), ``"web"`` (serve
-        the web viewer; its address is in :attr:`viewer_url`) or a gRPC URL to
-        connect to a running viewer.
-    web_port, grpc_port : ports of the web viewer and its gRPC server.
+    viewer : ``"none"``, ``"spawn"`` (start a native viewer), a
+        :class:`~operator_site.web_viewer.WebViewer` (serve the web viewer where
+        it says; its address is in :attr:`viewer_url`), ``"web"`` (the same on
+        its default ports, 127.0.0.1) or a gRPC URL to connect to a running viewer.
     """
 
     def __init__(
@@ -150,27 +159,32 @@ class Display:
         rrd_path: Path,
         robot: RobotConfig,
         room: RoomConfig,
-        viewer: str = "none",
-        *,
-        web_port: int = 9090,
-        grpc_port: int = 9876,
+        viewer: str | WebViewer = "none",
     ) -> None:
         self.rrd_path = rrd_path
         self.viewer_url = ""
+        self._page: PageServer | None = None
         self._rec = rr.RecordingStream("telepresence_operator")
+        web = WebViewer() if viewer == "web" else viewer if isinstance(viewer, WebViewer) else None
+        if web is not None:
+            try:  # checked before the run; a port taken since costs the viewer only
+                web = web.checked()
+            except ConfigError as exc:
+                log.warning("web viewer: %s; the run goes on without it", exc.reason)
+                web = None
         sinks: list[rr.FileSink | rr.GrpcSink | rr.GrpcServerSink] = [rr.FileSink(str(rrd_path))]
         if viewer == "spawn":
             rr.spawn(connect=False)
             sinks.append(rr.GrpcSink())
-        elif viewer == "web":
-            server = rr.GrpcServerSink("127.0.0.1", grpc_port)
-            sinks.append(server)
-        elif viewer != "none":
+        elif web is not None:
+            sinks.append(rr.GrpcServerSink(web.host, web.grpc_port))
+        elif isinstance(viewer, str) and viewer not in ("none", "web"):
             sinks.append(rr.GrpcSink(viewer))
         self._rec.set_sinks(*sinks, default_blueprint=blueprint())
-        if viewer == "web":
-            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server.uri)
-            self.viewer_url = f"http://127.0.0.1:{web_port}/?url={server.uri}"
+        if web is not None:
+            self._page = PageServer.start(web)
+            if self._page is not None:
+                self.viewer_url = web.url
         self._half = (robot.base_length_m / 2, robot.base_width_m / 2, 0.05)
         self._paths: dict[str, list[tuple[float, float]]] = {}
         self._series: dict[str, list[tuple[float, float]]] = {}
@@ -377,8 +391,14 @@ class Display:
         for n in self._paths:
             self._log_path(t_s, n)
         self._flush_series(t_s)
-        self._rec.flush()
+        try:
+            self._rec.flush()
+        except RuntimeError as exc:  # a live sink that failed (its gRPC server)
+            log.warning("display: %s", exc)
         self._rec.disconnect()
+        if self._page is not None:
+            self._page.close()
+            self._page = None
 
 
 def _rgb8(rgb: tuple[float, ...]) -> tuple[int, int, int]:

@@ -59,6 +59,7 @@ from operator_site.report import Evaluation, evaluate, percentiles, task_summary
 from operator_site.run_guard import METRICS_NAME, RunGuard
 from operator_site.sources import CommandSource, EStopHold, WebSource, make_source
 from operator_site.views import Views
+from operator_site.web_viewer import WebViewer
 from tp_common import jsonio
 from tp_common.cli import StopFlag
 from tp_common.config import RunConfig
@@ -225,7 +226,7 @@ def _new_run_dir(out_dir: Path) -> Path:
     raise RuntimeError(f"cannot create a run directory in {out_dir}")
 
 
-def run_operator(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> int:
+def run_operator(cfg: RunConfig, stop: StopFlag, *, viewer: str | WebViewer = "none") -> int:
     """Drive the command source, estimate, display; print the error table at the end."""
     result = drive(cfg, stop, viewer=viewer)
     if result is None:
@@ -410,7 +411,7 @@ def _robot_stats(console: ConsoleServer, bad: BadMessages) -> Callable[[zenoh.Sa
     return on_stats
 
 
-def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str = "none") -> RunResult | None:
+def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str | WebViewer = "none") -> RunResult | None:
     """The operator's run; ``None`` if the robot never answered."""
     keys = Keys(cfg.zenoh.namespace, cfg.zenoh.robot_id)
     op = cfg.operator
