@@ -24,6 +24,14 @@ Decisions made here:
   estimate includes it. Poses are told apart by their source's session and
   ``seq``: a restarted robot counts from 0 again, and its poses are fused at
   once, not taken for duplicates.
+* A new session of the robot is a robot started again, perhaps somewhere
+  else (the simulated one starts again at its start pose; a real one's pose
+  frame may be reset): the estimators start again at its first pose, as at the
+  run's start, and do not take it for an outlier of the old robot (the gate
+  would refuse it, and the estimate stay with the old robot until the gate's
+  lockout gives way). Their counters go on. Poses of an older session that
+  arrive after it (a late copy on a reordering link) are of a robot that is no
+  more: counted, not fused.
 * Commands go out every ``command_every`` ticks (``[operator]
   command_rate_hz``); the robot holds the last one in between, and the
   estimators are driven with it. When several command ticks fell due in one
@@ -99,6 +107,21 @@ class Arrival(NamedTuple):
 
     pose: Pose
     arrived_ns: int
+
+
+class TruthRecord(NamedTuple):
+    """The ground truth received (k samples), in stamp order."""
+
+    #: When each sample was true (ns, wall clock) (k,).
+    stamp_ns: np.ndarray
+    #: The true poses (k, 3).
+    pose: np.ndarray
+    #: The ``cmd_seq`` the robot had applied (k,).
+    cmd_seq: np.ndarray
+    #: The robot's session of each sample, numbered in the order first received (k,).
+    session: np.ndarray
+    #: The robot's step of each sample (k,) (a ROS 2 truth's: its message's seq).
+    step: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -330,7 +353,7 @@ class OperatorLoop:
         self.source = source
         self.sender = sender
         self.x0 = np.array([first_pose.x, first_pose.y, first_pose.yaw])
-        delay_cdf = cfg.channel.downlink.delay.build().cdf
+        delay_cdf = self._delay_cdf = cfg.channel.downlink.delay.build().cdf
         #: The display mode the source steers on, and the estimator it draws
         #: (run whether or not it is compared).
         self.display = DISPLAYS[source.display] if source.display is not None else None
@@ -355,8 +378,9 @@ class OperatorLoop:
         self.people = [ScriptedPath(p.path_m, p.speed_mps, loop=p.loop) for p in people]
         self.link = LinkState(op.rate_hz, first_pose)
         self.recorder = Recorder(self.track_names, 1 << 15)
-        #: Ground truth received: (stamp_ns, x, y, yaw, cmd_seq), in arrival order.
-        self.truth: list[tuple[int, float, float, float, int]] = []
+        #: Ground truth received: (stamp_ns, x, y, yaw, cmd_seq, sender, step),
+        #: in arrival order (``sender``: the robot's session).
+        self.truth: list[tuple[int, float, float, float, int, str, int]] = []
         #: The commands sent (linear, angular), by seq.
         self.commands: list[tuple[float, float]] = []
         #: Landing poses drawn: (seq of the command, x, y).
@@ -368,6 +392,12 @@ class OperatorLoop:
         self.skipped_commands = 0
         #: Robot restarts seen (poses from a new session).
         self.restarts = 0
+        #: The ticks from which the estimators followed a new session of the
+        #: robot (they started again at its first pose: its estimate is that
+        #: tick's), oldest first.
+        self.followed_from: list[int] = []
+        #: Poses of an older session than the one followed, not fused.
+        self.stale_session_poses = 0
         self._seq = 0
         self._command_every = op.command_every
         self._late_ns = round(op.command_dt_s * 1e9)
@@ -388,6 +418,8 @@ class OperatorLoop:
         self._sessions: LruDict[str, int] = LruDict(MAX_SESSIONS)
         self._sessions.put(first_pose.sender, 0)
         self._session_count = 1
+        # The number of the session the estimators follow.
+        self._followed = 0
         self._restarted_events: list[Event] = []
 
     # -- what the caller drives ------------------------------------------------------
@@ -427,7 +459,7 @@ class OperatorLoop:
         and return what to send and draw."""
         self._arrived(inputs.poses)
         for p in inputs.truth:
-            self.truth.append((p.stamp_ns, p.x, p.y, p.yaw, p.cmd_seq))
+            self.truth.append((p.stamp_ns, p.x, p.y, p.yaw, p.cmd_seq, p.sender, p.step))
         events = self._presence(inputs.presence) + self._feedback(now_ns)
         events += self._restarted_events
         self._restarted_events = []
@@ -472,13 +504,25 @@ class OperatorLoop:
 
     def truth_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Truth stamps (ns), poses (k, 3) and applied ``cmd_seq`` (k,), in stamp order."""
+        t = self.truth_record()
+        return t.stamp_ns, t.pose, t.cmd_seq
+
+    def truth_record(self) -> TruthRecord:
+        """The truth received, in stamp order, with the robot's session of each sample."""
         rows = sorted(self.truth)
         if not rows:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
-        stamps = np.array([r[0] for r in rows], dtype=np.int64)
-        poses = np.array([r[1:4] for r in rows], dtype=float)
-        cmd_seq = np.array([r[4] for r in rows], dtype=np.int64)
-        return stamps, poses, cmd_seq
+            empty = np.zeros(0, dtype=np.int64)
+            return TruthRecord(empty, np.zeros((0, 3)), empty, empty, empty)
+        numbers: dict[str, int] = {}
+        for r in self.truth:  # numbered in the order they were received
+            numbers.setdefault(r[5], len(numbers))
+        return TruthRecord(
+            np.array([r[0] for r in rows], dtype=np.int64),
+            np.array([r[1:4] for r in rows], dtype=float),
+            np.array([r[4] for r in rows], dtype=np.int64),
+            np.array([numbers[r[5]] for r in rows], dtype=np.int64),
+            np.array([r[6] for r in rows], dtype=np.int64),
+        )
 
     # -- the parts of a wake-up -----------------------------------------------------
 
@@ -585,7 +629,9 @@ class OperatorLoop:
         return cmd
 
     def _fuse(self, arrivals: Sequence[Arrival]) -> None:
-        """Fuse the poses arrived, with their lags at the time of the current estimate."""
+        """Fuse the poses arrived, with their lags at the time of the current
+        estimate: in runs of one session each, the estimators started again at
+        the first pose of a newer session than they follow."""
         if not arrivals:
             return
         poses = [a.pose for a in arrivals]
@@ -593,10 +639,25 @@ class OperatorLoop:
         zs = np.array([(p.x, p.y, p.yaw) for p in poses])
         lags = [max(0, round((state_ns - p.stamp_ns) * 1e-9 * rate)) for p in poses]
         seqs = [self._identity(p) for p in poses]
-        for est in self.estimators.values():
-            est.update_batch(zs, lags, seqs)
+        sessions = [s >> SEQ_BITS for s in seqs]
+        fresh = [True] * len(poses)
+        i = 0
+        while i < len(poses):
+            session = sessions[i]
+            j = i + 1
+            while j < len(poses) and sessions[j] == session:
+                j += 1
+            if session > self._followed:
+                self._follow(session, zs[i], lags[i])
+            if session == self._followed:
+                for est in self.estimators.values():
+                    est.update_batch(zs[i:j], lags[i:j], seqs[i:j])
+            else:
+                self.stale_session_poses += j - i
+                fresh[i:j] = [False] * (j - i)
+            i = j
         link = self.link
-        for a in arrivals:
+        for a, ok in zip(arrivals, fresh, strict=True):
             p = a.pose
             d = (a.arrived_ns - p.stamp_ns) * 1e-9  # the realised downlink delay
             link.downlink_s.append(d)
@@ -605,11 +666,35 @@ class OperatorLoop:
             up = self.timeline.echo(p.cmd_seq, p.stamp_ns)
             if up is not None:
                 link.uplink_s.append(up)
-            link.remember(p)
+            if ok:  # an old session's seq would count in the new one's loss
+                link.remember(p)
         self._fused_n += len(arrivals)
         if self._uplink_from_downlink and self._fused_n >= self._next_assume:
             self._next_assume = self._fused_n + MEDIAN_EVERY
             self.timeline.assume(float(np.median(link.downlink_s)))
+
+    def _follow(self, session: int, z: np.ndarray, lag: int) -> None:
+        """Start the estimators again at ``z`` (3,), the first pose of
+        ``session``, a newer session of the robot than they followed, taken
+        ``lag`` ticks ago: there then, and moved on since by the commands
+        applied in those ticks (a robot restarted while it moves, as the
+        estimators' start believes it sat at its first pose before)."""
+        fresh = make_estimators(
+            self.cfg.estimator, z, self.dt_s, self._delay_cdf, self.track_names,
+            jitter_s=LOOP_JITTER_S,
+        )  # fmt: skip
+        rec = self.recorder
+        since = rec.applied[max(0, rec.n - lag) : rec.n]
+        for name, est in fresh.items():
+            if len(since):
+                est.predict_batch(since, self.dt_s)
+            est.stats = self.estimators[name].stats  # the run's counts go on
+            self.estimators[name] = est
+        self.asekf = self.estimators.get("asekf")
+        self.ctl = self.asekf if self.asekf is not None else next(iter(self.estimators.values()))
+        self._followed = session
+        self.followed_from.append(max(0, self.ticks - 1))
+        log.info("the estimators start again at the new session's first pose")
 
     def _identity(self, p: Pose) -> int:
         """A pose's identity for the estimators' duplicate check: its session's

@@ -180,7 +180,8 @@ class Harness:
         out = self.loop.advance(inputs, now)
         for c in out.commands:
             robot.send(c)
-        self._truth_out = [robot.step(now)]
+        truth = robot.step(now)  # None: a robot that is down publishes none
+        self._truth_out = [truth] if truth is not None else []
         self.truth.append(robot.x.copy())
         if self.between:
             self.loop.advance(TickInput(robot.arrived(now + DT_NS - 1)), now + DT_NS - 1)
@@ -194,7 +195,8 @@ class Harness:
     def stall(self, ticks: int) -> None:
         """The operator is not woken for ``ticks`` ticks (the robot steps on)."""
         for _ in range(ticks):
-            self._truth_out += [self.robot.step(self.now_ns)]
+            truth = self.robot.step(self.now_ns)
+            self._truth_out += [truth] if truth is not None else []
             self.truth.append(self.robot.x.copy())
             self.k += 1
 
