@@ -658,6 +658,7 @@ def _summary(
         "received": dict(station.inbox.received),
         "dropped_messages": station.bad.summary(),
         "estimator_stats": {k: e.stats.as_dict() for k, e in loop.estimators.items()},
+        "truth_gaps": ev.gaps,
     }
     if station.console is not None:
         summary["console"] = station.console.summary()
