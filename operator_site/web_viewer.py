@@ -20,16 +20,18 @@ Decisions made here:
   nothing started and no run folder made. Taken in the moment between the
   check and the run's display, the run goes on without the viewer and says so
   (a run is not given up for its viewer).
-* The page's process dies with the operator, even with a SIGKILL: this module,
-  run as the child, asks for ``PR_SET_PDEATHSIG`` and then becomes ``rerun``
-  (the signal is kept across ``exec``). It runs below the control loop
-  (SCHED_IDLE, not held to a pinned operator's CPU), as the renderer does.
+* The page's process dies with the operator, even with a SIGKILL
+  (:func:`tp_common.children.die_with_parent`: the signal is kept across the
+  ``exec`` into ``rerun``). This module, run as the child, puts it below the
+  control loop first (nice :data:`PAGE_NICE`, not held to a pinned operator's
+  CPU) and then becomes ``rerun``. Not SCHED_IDLE, as the renderer: on a busy
+  machine that starved the page's server for good, and it only wakes when a
+  browser asks.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import importlib.util
 import ipaddress
 import logging
@@ -43,7 +45,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from tp_common.config import ConfigError
+from tp_common.children import die_with_parent
 from tp_common.cpu import unpin_child
 
 log = logging.getLogger("tp-operator")
@@ -52,8 +54,8 @@ log = logging.getLogger("tp-operator")
 START_TIMEOUT_S = 10.0
 #: How long it is given to end when asked (s) before it is killed.
 STOP_TIMEOUT_S = 2.0
-#: ``prctl`` option: the signal a process gets when its parent thread ends.
-_PR_SET_PDEATHSIG = 1
+#: The page's process runs at this nice value: below the control loop.
+PAGE_NICE = 10
 
 
 def _wildcard(host: str) -> bool:
@@ -110,6 +112,9 @@ class WebViewer:
         ConfigError
             Naming the flag and the port that cannot be listened on, and why.
         """
+        # Not at the top: the page's process, which runs this module, needs none of it.
+        from tp_common.config import ConfigError
+
         if self.grpc_port and self.grpc_port == self.web_port:
             raise ConfigError("--viewer-grpc-port", self.grpc_port,
                               "must differ from --viewer-web-port")  # fmt: skip
@@ -174,10 +179,12 @@ class PageServer:
         argv = [str(rerun_binary()), "--serve-web", "--bind", viewer.host,
                 "--web-viewer-port", str(viewer.web_port), viewer.grpc_url]  # fmt: skip
         proc = subprocess.Popen(
-            [sys.executable, "-m", __name__, str(os.getpid()), *argv],
+            [sys.executable, "-m", __name__, *argv],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
+            # It keeps nothing worth a clean end: killed at once.
+            preexec_fn=die_with_parent(signal.SIGKILL),
         )
         server = cls(viewer, proc)
         host = "127.0.0.1" if _wildcard(viewer.host) else viewer.host
@@ -211,26 +218,18 @@ class PageServer:
             proc.wait()
 
 
-def _become(parent: int, argv: Sequence[str]) -> None:
-    """In the child: die with ``parent``, step below the control loop, exec ``argv``."""
+def _become(argv: Sequence[str]) -> None:
+    """In the child: step below the control loop, then exec ``argv``."""
     # A Ctrl-C in a terminal reaches the whole process group: the operator decides
     # when the page stops.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    libc = ctypes.CDLL(None, use_errno=True)
-    if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
-        raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
-    if os.getppid() != parent:  # it ended before the request was made
-        sys.exit(0)
     unpin_child()
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):  # not Linux
-        os.nice(10)
+    os.nice(PAGE_NICE)
     os.execv(argv[0], list(argv))
 
 
 if __name__ == "__main__":
-    _become(int(sys.argv[1]), sys.argv[2:])
+    _become(sys.argv[1:])
 
 
 __all__ = ["PageServer", "WebViewer", "probe", "rerun_binary"]
