@@ -141,10 +141,10 @@ def check_listen(cfg: RunConfig, viewer: str | WebViewer) -> str | WebViewer:
 
 
 def _work(cfg: RunConfig, args: argparse.Namespace, stop: StopFlag) -> int:
+    check_operator_files(cfg)  # before pybullet's import prints its banner
     from operator_site.node import run_operator  # rerun and filters load only when running
 
     cfg = with_ui(cfg, args.ui)
-    check_operator_files(cfg)
     viewer = check_listen(cfg, viewer_of(args))
     return run_operator(cfg, stop, viewer=viewer)
 

@@ -16,14 +16,18 @@ from estimator.ekf import Ekf
 from estimator.pmf import Cdf, OnlinePmf, horizon_from_cdf, pmf_from_cdf
 from estimator.replay import DeadReckoning, DelayedMeasurement, ReplayEkf
 from estimator.replay_dyn import ReplayDynEkf
-from tp_common.config import ESTIMATOR_NAMES, EstimatorConfig
+from tp_common.config import (
+    ESTIMATOR_NAMES,
+    HORIZON_QUANTILE,
+    MAX_HORIZON_STEPS,
+    EstimatorConfig,
+)
 
 #: The estimators that predict with the nominal kinematics and so take
 #: ``[estimator] command_gains`` (the dynamics filters have gains of their own).
 KINEMATIC = frozenset({"ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning"})
-#: The horizon derived from a delay model covers this quantile of its delays ...
-HORIZON_QUANTILE = 0.999
-#: ... times this margin, plus :data:`HORIZON_EXTRA_STEPS` for the transport.
+#: The horizon derived from a delay model covers its :data:`HORIZON_QUANTILE` ...
+#: times this margin, plus :data:`HORIZON_EXTRA_STEPS` for the transport.
 HORIZON_MARGIN = 1.2
 HORIZON_EXTRA_STEPS = 5
 
@@ -61,13 +65,21 @@ def resolve_horizon(
     """The AS-EKF horizon N (ticks): as configured, or (``horizon_steps = 0``)
     derived from the delay model's 99.9 % quantile with a margin, plus
     ``jitter_s`` (s) of the receiver's own scheduling (a live loop on a busy
-    machine fuses some poses later than they arrive)."""
+    machine fuses some poses later than they arrive), the margins capped at
+    :data:`~tp_common.config.MAX_HORIZON_STEPS`.
+
+    Raises
+    ------
+    ValueError
+        The quantile itself is beyond that bound (the loader refuses such a run).
+    """
     if cfg.horizon_steps > 0:
         return cfg.horizon_steps
     if delay_cdf is None:
         raise ValueError("horizon_steps = 0 needs a delay model to derive the horizon from")
-    q = horizon_from_cdf(delay_cdf, rate_hz, HORIZON_QUANTILE)
-    return math.ceil(q * HORIZON_MARGIN) + HORIZON_EXTRA_STEPS + math.ceil(jitter_s * rate_hz)
+    q = horizon_from_cdf(delay_cdf, rate_hz, HORIZON_QUANTILE, MAX_HORIZON_STEPS)
+    margins = math.ceil(q * HORIZON_MARGIN) + HORIZON_EXTRA_STEPS + math.ceil(jitter_s * rate_hz)
+    return min(MAX_HORIZON_STEPS, margins)
 
 
 def make_estimators(

@@ -29,7 +29,6 @@ pauses where it was instead of running on without the robot.
 
 from __future__ import annotations
 
-import csv
 import logging
 import math
 import os
@@ -51,6 +50,7 @@ from operator_site.paths import PlannedPath, raster_path
 from operator_site.shown import Shown
 from tp_common.config import COMMAND_SOURCES, ConfigError, OperatorConfig, RobotConfig
 from tp_common.task import read_task
+from tp_common.trajectory import read_waypoints
 
 log = logging.getLogger("tp-operator")
 
@@ -101,42 +101,6 @@ class PathSource:
 
     def close(self) -> None:
         pass
-
-
-def read_waypoints(path: Path) -> np.ndarray:
-    """Waypoints (k, 2) from a CSV file with columns ``x``, ``y`` (m).
-
-    Raises
-    ------
-    ConfigError
-        Naming the file and the row and column of the first bad value.
-    """
-    key = "operator.waypoints.file"
-    try:
-        with path.open(newline="") as f:
-            reader = csv.DictReader(f)
-            cols = reader.fieldnames or []
-            for c in ("x", "y"):
-                if c not in cols:
-                    raise ConfigError(key, str(path), f"no column {c!r} (columns: x, y)")
-            rows = []
-            for i, row in enumerate(reader, start=2):
-                pt = []
-                for c in ("x", "y"):
-                    try:
-                        v = float(row[c])
-                    except (TypeError, ValueError):
-                        raise ConfigError(key, str(path), f"row {i}, column {c}: "
-                                          f"{row[c]!r} is not a number") from None  # fmt: skip
-                    if not math.isfinite(v):
-                        raise ConfigError(key, str(path), f"row {i}, column {c}: not finite")
-                    pt.append(v)
-                rows.append(pt)
-    except OSError as exc:
-        raise ConfigError(key, str(path), exc.strerror or "cannot be read") from None
-    if not rows:
-        raise ConfigError(key, str(path), "no waypoints")
-    return np.array(rows)
 
 
 class WaypointSource:

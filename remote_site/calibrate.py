@@ -70,6 +70,7 @@ from remote_site.odometry import Odometer
 from remote_site.umbmark import UmbmarkResult, analyse, drive_squares, relative_error
 from tp_common.cli import EXIT_USAGE
 from tp_common.config import ConfigError, PlantConfig, RobotConfig, RunConfig, load_config
+from tp_common.files import FileError, check_writable_dir
 from tp_common.model.drive import DriveLimiter
 
 if TYPE_CHECKING:
@@ -545,6 +546,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         cfg = load_config(args.config)
+        # Checked before the minutes of calibrating, not after them.
+        try:
+            check_writable_dir(out.parent)
+            if not out.parent.is_dir():
+                raise FileError(f"{out.parent} does not exist")
+        except FileError as exc:
+            raise ConfigError("--out", str(out), exc.reason) from None
     except ConfigError as exc:
         print(f"tp-calibrate: {exc}", file=sys.stderr)
         return EXIT_USAGE

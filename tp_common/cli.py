@@ -27,6 +27,7 @@ from tp_common.config import (
     with_zenoh_overrides,
 )
 from tp_common.cpu import CpuError, pin, short_slices
+from tp_common.files import MAX_CONFIG_BYTES, FileError, read_bytes
 from tp_common.session import SessionError, SessionStoppedError, SessionTimeoutError, stop_waiting
 
 #: Exit status for bad configuration or arguments (as argparse uses).
@@ -106,7 +107,16 @@ def load_run_config(args: argparse.Namespace) -> RunConfig:
     ConfigError
         Naming the bad key (or flag) and its value.
     """
-    return with_zenoh_overrides(load_config(args.config), zenoh_overrides(args))
+    cfg = with_zenoh_overrides(load_config(args.config), zenoh_overrides(args))
+    if cfg.zenoh.config_file:
+        # Zenoh reads the file whole, unbounded, once the session opens: checked
+        # here, so that a launcher refuses it before it starts anything.
+        key = "--zenoh-config" if args.zenoh_config is not None else "zenoh.config_file"
+        try:
+            read_bytes(cfg.zenoh.config_file, MAX_CONFIG_BYTES)
+        except FileError as exc:
+            raise ConfigError(key, cfg.zenoh.config_file, exc.reason) from None
+    return cfg
 
 
 def setup_logging(name: str, verbose: bool) -> logging.Logger:

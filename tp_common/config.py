@@ -12,6 +12,7 @@ print it and exit with status 2.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import math
@@ -22,6 +23,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from estimator.pmf import horizon_from_cdf
+from tp_common.files import (
+    MAX_CONFIG_BYTES,
+    FileError,
+    check_writable_dir,
+    read_text,
+)
 from tp_common.model.delays import DELAY_MODELS, TRACE_MODES, DelayModel, make_delay
 from tp_common.model.loss import LOSS_MODELS, LossModel, make_loss
 from tp_common.ros2.rmw import check_namespace, fully_qualified
@@ -63,6 +71,40 @@ def _probability(obj: object, *names: str) -> None:
     for name in names:
         if not 0.0 <= getattr(obj, name) <= 1.0:
             raise _FieldError(name, "must be a probability in [0, 1]")
+
+
+def _at_most(obj: object, bound: float, *names: str) -> None:
+    for name in names:
+        if not getattr(obj, name) <= bound:
+            raise _FieldError(name, f"must be at most {bound:g}")
+
+
+#: Largest coordinate or size (m) of anything in the room: its walls, boxes,
+#: people and paths, and the robot itself. Bullet and its TinyRenderer compute in
+#: float32: a room 1e8 m wide left the camera's renderer rasterising one frame for
+#: minutes (1e7 m: 20 ms), and float32's step at 1 km is 0.06 mm, below the
+#: millimetre a contact rests at. A kilometre is a warehouse.
+MAX_EXTENT_M = 1000.0
+#: Fastest loop rate (Hz) of the robot's simulation and the operator's
+#: estimators: ten times the paper's 500 Hz. A Python step costs tens of
+#: microseconds, and what a run allocates per second (the horizon's ticks, a
+#: planned path's commands) grows with the rate.
+MAX_RATE_HZ = 5000.0
+
+
+def _extent(obj: object, *names: str) -> None:
+    """Every number of the fields ``names`` (numbers or tuples of them) within
+    :data:`MAX_EXTENT_M` in magnitude."""
+    for name in names:
+        value = getattr(obj, name)
+        if not all(abs(v) <= MAX_EXTENT_M for v in _numbers(value)):
+            raise _FieldError(name, f"must be within {MAX_EXTENT_M:g} m")
+
+
+def _numbers(value: Any) -> list[float]:
+    if isinstance(value, tuple):
+        return [v for item in value for v in _numbers(item)]
+    return [value]
 
 
 ZENOH_MODES = ("peer", "client", "router")
@@ -111,6 +153,8 @@ class RobotConfig:
 
     def validate(self) -> None:
         _positive(self, *(f.name for f in dataclasses.fields(self)))
+        _extent(self, "track_width_m", "wheel_radius_m", "base_length_m", "base_width_m",
+                "height_m")  # fmt: skip
 
 
 def _color(obj: object, name: str) -> None:
@@ -145,6 +189,7 @@ class BoxConfig:
         _vector(self, "size_m", 3)
         if not all(s > 0 for s in self.size_m):
             raise _FieldError("size_m", "must be > 0")
+        _extent(self, "center_m", "size_m")
         _color(self, "color_rgb")
 
 
@@ -172,6 +217,7 @@ class PersonConfig:
             raise _FieldError("path_m", "must be a non-empty list of [x, y] points")
         _non_negative(self, "speed_mps")
         _positive(self, "radius_m", "height_m")
+        _extent(self, "path_m", "radius_m", "height_m")
         _color(self, "color_rgb")
 
 
@@ -197,6 +243,10 @@ class RoomConfig:
         if not all(s > 0 for s in self.size_m):
             raise _FieldError("size_m", "must be > 0")
         _positive(self, "wall_height_m", "wall_thickness_m")
+        _extent(self, "origin_m", "size_m", "wall_height_m", "wall_thickness_m")
+        far = (o + s for o, s in zip(self.origin_m, self.size_m, strict=True))
+        if not all(abs(v) <= MAX_EXTENT_M for v in far):
+            raise _FieldError("size_m", f"origin_m + size_m must be within {MAX_EXTENT_M:g} m")
         _color(self, "wall_color_rgb")
 
 
@@ -277,6 +327,8 @@ class RemoteConfig:
             raise _FieldError("interface", f"must be one of {', '.join(INTERFACES)}")
         _positive(self, "rate_hz", "watchdog_timeout_s", "wheel_diameter_ratio", "wheelbase_scale",
                   "camera_width_px", "camera_height_px", "truth_rate_hz")  # fmt: skip
+        _at_most(self, MAX_RATE_HZ, "rate_hz")
+        _non_negative(self, "seed")  # numpy's default_rng takes integers >= 0
         if self.truth_rate_hz > self.rate_hz:
             raise _FieldError("truth_rate_hz", f"must be at most rate_hz ({self.rate_hz:g})")
         if self.rate_hz / self.truth_rate_hz > MAX_TRUTH_BATCH:
@@ -421,6 +473,15 @@ class ChannelConfig:
     def validate(self) -> None:
         if self.interface not in INTERFACES:
             raise _FieldError("interface", f"must be one of {', '.join(INTERFACES)}")
+        _non_negative(self, "seed")  # numpy's default_rng takes integers >= 0
+
+
+#: Most legs of a raster scan: it is planned leg by leg before the run (the
+#: paper's has 4).
+MAX_RASTER_LEGS = 1000
+#: Longest a planned path may take to drive (s): it is planned whole before the
+#: run, a command (16 bytes) a tick, 29 MB for an hour at 500 Hz.
+MAX_PLANNED_PATH_S = 3600.0
 
 
 @dataclass(frozen=True)
@@ -435,6 +496,17 @@ class RasterConfig:
 
     def validate(self) -> None:
         _positive(self, "leg_m", "step_m", "legs", "linear_mps", "angular_radps")
+        _at_most(self, MAX_RASTER_LEGS, "legs")
+        _extent(self, "leg_m", "step_m")
+
+    def drive_time_s(self, robot: RobotConfig) -> float:
+        """How long the scan takes at least (s): its legs and steps at their speed
+        and its turns (two quarter turns between legs) at theirs, both capped by
+        ``robot``'s limits (its accelerations and pauses only add to it)."""
+        v = min(self.linear_mps, robot.max_linear_mps)
+        w = min(self.angular_radps, robot.max_angular_radps)
+        gaps = self.legs - 1
+        return (self.legs * self.leg_m + gaps * self.step_m) / v + gaps * math.pi / w
 
 
 @dataclass(frozen=True)
@@ -636,6 +708,7 @@ class OperatorConfig:
             raise _FieldError("interface", f"must be one of {', '.join(INTERFACES)}")
         _positive(self, "rate_hz", "command_rate_hz", "display_rate_hz", "wait_for_robot_s",
                   "feedback_timeout_s")  # fmt: skip
+        _at_most(self, MAX_RATE_HZ, "rate_hz")
         _non_negative(self, "settle_s", "view_rate_hz", "view_error_rate_hz", "fuse_interval_s")
         if self.command_rate_hz > self.rate_hz:
             raise _FieldError("command_rate_hz", f"must be at most rate_hz ({self.rate_hz:g})")
@@ -709,6 +782,16 @@ class DynamicsConfig:
                   "q_angular_rad2_per_s3")  # fmt: skip
 
 
+#: Longest horizon N (ticks) of the augmented estimators, configured or derived
+#: from the delay: an AS-EKF keeps a covariance of (3 (N + 1))^2 doubles, 288 MB at
+#: 2000 for each augmented estimator of a run, and an update reads all of it.
+#: 2000 ticks are 4 s of lag at the 500 Hz default.
+MAX_HORIZON_STEPS = 2000
+#: The horizon derived from a delay model (``horizon_steps = 0``) covers this
+#: quantile of its delays (with margins, ``operator_site/estimators.py``).
+HORIZON_QUANTILE = 0.999
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
     """Which estimators run, their noise settings, horizon and gate."""
@@ -742,6 +825,7 @@ class EstimatorConfig:
             if name not in ESTIMATOR_NAMES:
                 raise _FieldError("run", f"{name!r} is not one of {', '.join(ESTIMATOR_NAMES)}")
         _non_negative(self, "horizon_steps", "gate_chi2")
+        _at_most(self, MAX_HORIZON_STEPS, "horizon_steps")
         if self.pmf_source not in PMF_SOURCES:
             raise _FieldError("pmf_source", f"must be one of {', '.join(PMF_SOURCES)}")
         if not 0.0 < self.pmf_forgetting <= 1.0:
@@ -846,14 +930,49 @@ def default_config_path() -> Path:
     return Path(str(resources.files("tp_config").joinpath("default.toml")))
 
 
-def _read_toml(path: Path) -> dict[str, Any]:
+#: Deepest nesting of tables and arrays in a TOML file read: the run's own is 5
+#: (``channel.downlink.delay`` in an experiment's scenario); the loader's merge and
+#: copies recurse, and Python's stack would not take a thousand.
+MAX_TOML_DEPTH = 32
+
+
+def read_toml(path: str | Path, key: str, value: object = None) -> dict[str, Any]:
+    """The table of the TOML file at ``path``, read bounded (:mod:`tp_common.files`).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key`` and ``value`` (default: the path), when the file cannot
+        be read, is larger than :data:`~tp_common.files.MAX_CONFIG_BYTES`, is not
+        UTF-8 or not TOML, or nests deeper than :data:`MAX_TOML_DEPTH`.
+    """
+    value = str(path) if value is None else value
     try:
-        with path.open("rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError("--config", str(path), "file not found") from None
+        table = tomllib.loads(read_text(path, MAX_CONFIG_BYTES))
+    except FileError as exc:
+        raise ConfigError(key, value, exc.reason) from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("--config", str(path), f"not valid TOML: {exc}") from None
+        raise ConfigError(key, value, f"not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(key, value, f"nested deeper than {MAX_TOML_DEPTH} levels") from None
+    if _depth(table) > MAX_TOML_DEPTH:
+        raise ConfigError(key, value, f"nested deeper than {MAX_TOML_DEPTH} levels")
+    return table
+
+
+def _depth(value: Any) -> int:
+    """How deeply tables and arrays nest in ``value`` (a plain value: 0)."""
+    depth, level = 0, [value]
+    while level:
+        depth += 1
+        nxt: list[Any] = []
+        for v in level:
+            if isinstance(v, dict):
+                nxt.extend(v.values())
+            elif isinstance(v, list):
+                nxt.extend(v)
+        level = nxt
+    return depth - 1
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -865,6 +984,13 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
         else:
             out[key] = value
     return out
+
+
+#: Longest array of the configuration: each is a short list a person writes (boxes,
+#: people, a person's path, speed steps, estimators), and each item costs work
+#: while the run goes (a box is a body the simulation collides with and the
+#: renderers draw, a person is moved every step).
+MAX_ARRAY_ITEMS = 1000
 
 
 def _convert(value: Any, hint: Any, key: str) -> Any:
@@ -896,6 +1022,8 @@ def _convert(value: Any, hint: Any, key: str) -> Any:
         (item_hint, _) = typing.get_args(hint)
         if not isinstance(value, list):
             raise ConfigError(key, value, "must be an array")
+        if len(value) > MAX_ARRAY_ITEMS:
+            raise ConfigError(key, f"{len(value)} items", f"at most {MAX_ARRAY_ITEMS}")
         return tuple(_convert(v, item_hint, f"{key}[{i}]") for i, v in enumerate(value))
     raise TypeError(f"unsupported config field type {hint!r} at {key}")  # a bug, not input
 
@@ -971,7 +1099,8 @@ def _prepare_user_delays(user: dict[str, Any], default: dict[str, Any]) -> None:
 
 def _steps_to_seconds(raw: dict[str, Any]) -> None:
     """Rewrite ``mean_steps``/``std_steps`` of each delay table into seconds (in place)."""
-    rate = raw.get("remote", {}).get("rate_hz")
+    remote = raw.get("remote")
+    rate = remote.get("rate_hz") if isinstance(remote, dict) else None
     for direction, table in _delay_tables(raw):
         for stem in ("mean", "std"):
             steps_key = f"{stem}_steps"
@@ -1017,16 +1146,9 @@ def _merge_calibration(raw: dict[str, Any], base_dir: Path | None) -> None:
     path = Path(name).expanduser()
     if not path.is_absolute():
         path = (base_dir if base_dir is not None else Path.cwd()) / path
-    path = path.resolve()
-    try:
-        with path.open("rb") as f:
-            table = tomllib.load(f)
-    except OSError as exc:
-        raise ConfigError(
-            "estimator.calibration", name, f"cannot read it ({exc.strerror})"
-        ) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("estimator.calibration", name, f"not valid TOML: {exc}") from None
+    with contextlib.suppress(OSError, RuntimeError):  # a symlink loop: read_toml says so
+        path = path.resolve()
+    table = read_toml(path, "estimator.calibration", name)
     where = f"only [estimator] keys may be set in the calibration file {path}"
     for key, value in table.items():
         if key != "estimator" or not isinstance(value, dict):
@@ -1048,7 +1170,9 @@ def parse_config(
     ``base_dir`` is where a relative ``[estimator] calibration`` path is taken
     from (default: the working directory).
     """
-    default = copy.deepcopy(default if default is not None else _read_toml(default_config_path()))
+    if default is None:
+        default = read_toml(default_config_path(), "default.toml")
+    default = copy.deepcopy(default)
     user = copy.deepcopy(user)
     _prepare_user_delays(user, default)
     raw = _merge(default, user)
@@ -1088,7 +1212,31 @@ def _build_run(raw: dict[str, Any]) -> RunConfig:
                 continue
             raise ConfigError(f.name, None, "missing section")
         kwargs[f.name] = _convert(raw[f.name], hints[f.name], f.name)
-    return RunConfig(**kwargs)
+    cfg = RunConfig(**kwargs)
+    _check_run(cfg)
+    return cfg
+
+
+def _check_run(cfg: RunConfig) -> None:
+    """The checks across sections: values each section allows that are still too
+    much together (what they would cost to plan or to allocate)."""
+    raster = cfg.operator.raster
+    drive_s = raster.drive_time_s(cfg.robot)
+    if not drive_s <= MAX_PLANNED_PATH_S:
+        raise ConfigError("operator.raster.legs", raster.legs,
+                          f"the scan would take {drive_s:.3g} s to drive at its speeds, more "
+                          f"than {MAX_PLANNED_PATH_S:g} s")  # fmt: skip
+    if cfg.estimator.horizon_steps == 0:
+        # The operator's estimators tick at its rate, the offline lab's at the robot's.
+        rate_hz = max(cfg.operator.rate_hz, cfg.remote.rate_hz)
+        try:
+            horizon_from_cdf(cfg.channel.downlink.delay.build().cdf, rate_hz, HORIZON_QUANTILE,
+                             MAX_HORIZON_STEPS)  # fmt: skip
+        except ValueError:
+            why = (f"the horizon derived from [channel.downlink.delay] would be beyond "
+                   f"{MAX_HORIZON_STEPS} ticks: give horizon_steps (1 to {MAX_HORIZON_STEPS}; "
+                   "later poses are dropped)")  # fmt: skip
+            raise ConfigError("estimator.horizon_steps", 0, why) from None
 
 
 def with_zenoh_overrides(cfg: RunConfig, over: dict[str, Any]) -> RunConfig:
@@ -1135,8 +1283,30 @@ def with_channel_update(cfg: RunConfig, table: dict[str, Any]) -> RunConfig:
 
 def load_config(path: str | Path | None = None) -> RunConfig:
     """Load the default run, with the user's file at ``path`` merged over it."""
-    user = _read_toml(Path(path)) if path is not None else {}
+    user = read_toml(path, "--config") if path is not None else {}
     return parse_config(user, base_dir=Path(path).resolve().parent if path is not None else None)
+
+
+def check_operator_files(cfg: RunConfig) -> None:
+    """Check the files only the operator uses, before anything starts (tp-operator
+    and tp-launch call it; the robot and the channel, perhaps on other hosts, need
+    neither): that a run folder can be made in ``[operator] out_dir``, and the
+    waypoints file when the source drives by it.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key, its value and why.
+    """
+    op = cfg.operator
+    try:
+        check_writable_dir(op.out_dir)
+    except FileError as exc:
+        raise ConfigError("operator.out_dir", op.out_dir, exc.reason) from None
+    if op.source == "waypoints":
+        from tp_common.trajectory import read_waypoints  # the path files build on this module
+
+        read_waypoints(Path(op.waypoints.file))
 
 
 __all__ = [
@@ -1162,9 +1332,11 @@ __all__ = [
     "TaskConfig",
     "ZenohConfig",
     "as_table",
+    "check_operator_files",
     "default_config_path",
     "load_config",
     "parse_config",
+    "read_toml",
     "split_bind",
     "with_channel_update",
     "with_task_room",

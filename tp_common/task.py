@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,11 +54,14 @@ import numpy as np
 
 from tp_common.collisions import COLLISION_QUIET_S, CollisionCounter
 from tp_common.config import (
+    MAX_ARRAY_ITEMS,
+    MAX_EXTENT_M,
     BoxConfig,
     ConfigError,
     RobotConfig,
     RoomConfig,
     _convert,
+    read_toml,
 )
 
 #: A robot slower than this (m/s, a tenth of its top speed) and turning slower
@@ -111,9 +113,10 @@ def _point(value: Any, key: str, path: Path) -> tuple[float, float]:
         not isinstance(value, list)
         or len(value) != 2
         or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-        or not all(math.isfinite(v) for v in value)
+        or not all(math.isfinite(v) and abs(v) <= MAX_EXTENT_M for v in value)
     ):
-        raise ConfigError(key, value, f"must be [x, y], two finite numbers (m) (in {path})")
+        raise ConfigError(key, value, f"must be [x, y], two numbers within {MAX_EXTENT_M:g} m "
+                          f"(in {path})")  # fmt: skip
     return float(value[0]), float(value[1])
 
 
@@ -126,14 +129,7 @@ def read_task(path: Path) -> Task:
         Naming the key of the first bad value (``operator.task.file`` for the
         file itself).
     """
-    try:
-        with path.open("rb") as f:
-            raw = tomllib.load(f)
-    except OSError as exc:
-        reason = exc.strerror or "cannot be read"
-        raise ConfigError("operator.task.file", str(path), reason) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("operator.task.file", str(path), f"not valid TOML: {exc}") from None
+    raw = read_toml(path, "operator.task.file")
     for k, v in raw.items():
         if k not in {"task", "boxes"}:
             raise ConfigError(f"task {path}: {k}", v, "unknown section (task, boxes)")
@@ -146,6 +142,8 @@ def read_task(path: Path) -> Task:
     wps = t.get("waypoints")
     if not isinstance(wps, list) or not wps:
         raise ConfigError("task.waypoints", wps, f"must be a non-empty list of [x, y] (in {path})")
+    if len(wps) > MAX_ARRAY_ITEMS:
+        raise ConfigError("task.waypoints", f"{len(wps)} items", f"at most {MAX_ARRAY_ITEMS}")
     points = [_point(w, f"task.waypoints[{i}]", path) for i, w in enumerate(wps)]
     start = _point(t.get("start_m", [0.0, 0.0]), "task.start_m", path)
     stop = t.get("stop", False)
@@ -154,6 +152,8 @@ def read_task(path: Path) -> Task:
     boxes_raw = raw.get("boxes", [])
     if not isinstance(boxes_raw, list):
         raise ConfigError("boxes", boxes_raw, f"must be an array of tables (in {path})")
+    if len(boxes_raw) > MAX_ARRAY_ITEMS:
+        raise ConfigError("boxes", f"{len(boxes_raw)} items", f"at most {MAX_ARRAY_ITEMS}")
     boxes = tuple(_convert(b, BoxConfig, f"boxes[{i}]") for i, b in enumerate(boxes_raw))
     return Task(
         name=str(t.get("name", path.stem)),

@@ -1,20 +1,30 @@
-"""Trajectory CSV files: truth and the commands applied, one row per tick.
+"""Path CSV files: trajectories and waypoints.
 
-Columns (``docs/experiments.md``): ``t`` (s), ``x``, ``y`` (m), ``yaw`` (rad),
+A trajectory holds the truth and the commands applied, one row per tick. Columns
+(``docs/experiments.md``): ``t`` (s), ``x``, ``y`` (m), ``yaw`` (rad),
 ``linear`` (m/s), ``angular`` (rad/s): the pose at ``t`` and the command applied
-from ``t`` to the next row. Extra columns are ignored. A bad file is refused
-with the row and column named.
+from ``t`` to the next row. Extra columns are ignored.
+
+A waypoints file (``[operator.waypoints] file``) holds columns ``x``, ``y`` (m),
+one waypoint a row.
+
+Both are read bounded (:func:`tp_common.files.read_text`); a bad file is
+refused with the row and column named.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from tp_common.config import MAX_EXTENT_M, ConfigError
+from tp_common.files import MAX_CSV_BYTES, FileError, read_text
 
 
 @dataclass(frozen=True)
@@ -54,10 +64,10 @@ def read_trajectory(path: str | Path) -> Trajectory:
     """
     path = Path(path)
     try:
-        f = path.open(newline="", encoding="utf-8")
-    except OSError as exc:
-        raise TrajectoryError(f"{path}: {exc.strerror}") from None
-    with f:
+        text = read_text(path, MAX_CSV_BYTES)
+    except FileError as exc:
+        raise TrajectoryError(f"{path}: {exc.reason}") from None
+    with io.StringIO(text, newline="") as f:
         reader = csv.DictReader(f)
         header = reader.fieldnames or []
         missing = [c for c in COLUMNS if c not in header]
@@ -91,6 +101,44 @@ def read_trajectory(path: str | Path) -> Trajectory:
             f"{path}: row {i}, column t: uneven tick (rows must be {dt:.6g} s apart)"
         )
     return Trajectory(truth=a[:, 1:4], commands=a[:-1, 4:6], dt_s=dt)
+
+
+def read_waypoints(path: Path) -> np.ndarray:
+    """Waypoints (k, 2) from a CSV file with columns ``x``, ``y`` (m).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``operator.waypoints.file``, the file and the row and column of
+        the first bad value (or why the file cannot be read).
+    """
+    key = "operator.waypoints.file"
+    try:
+        text = read_text(path, MAX_CSV_BYTES)
+    except FileError as exc:
+        raise ConfigError(key, str(path), exc.reason) from None
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    cols = reader.fieldnames or []
+    for c in ("x", "y"):
+        if c not in cols:
+            raise ConfigError(key, str(path), f"no column {c!r} (columns: x, y)")
+    rows = []
+    for i, row in enumerate(reader, start=2):
+        pt = []
+        for c in ("x", "y"):
+            try:
+                v = float(row[c])
+            except (TypeError, ValueError):
+                raise ConfigError(key, str(path), f"row {i}, column {c}: "
+                                  f"{row[c]!r} is not a number") from None  # fmt: skip
+            if not (math.isfinite(v) and abs(v) <= MAX_EXTENT_M):
+                raise ConfigError(key, str(path), f"row {i}, column {c}: not within "
+                                  f"{MAX_EXTENT_M:g} m")  # fmt: skip
+            pt.append(v)
+        rows.append(pt)
+    if not rows:
+        raise ConfigError(key, str(path), "no waypoints")
+    return np.array(rows)
 
 
 def write_trajectory(path: str | Path, traj: Trajectory, t0_s: float = 0.0) -> None:

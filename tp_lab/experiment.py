@@ -32,7 +32,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import tomllib
 import zlib
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -57,7 +56,9 @@ from tp_common.config import (
     RunConfig,
     as_table,
     parse_config,
+    read_toml,
 )
+from tp_common.files import FileError, check_writable_dir
 from tp_common.model.plant import Plant
 from tp_common.session import free_port
 from tp_common.task import TASK_METRICS
@@ -119,6 +120,44 @@ class Experiment:
     driver: str = "move_and_wait"
 
 
+#: Most seeds an experiment may ask for, and most scenarios (each swept value
+#: one): every scenario is a run configuration parsed before the first run, and
+#: every (scenario, seed) pair is a run that simulates a whole path (offline) or
+#: takes its real time (live). The shipped studies use 3 seeds and 8 scenarios.
+MAX_SEEDS = 1000
+MAX_SCENARIOS = 1000
+
+
+def _table(value: Any, key: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise ConfigError(key, value, "must be a table")
+    return value
+
+
+def _string(value: Any, key: str) -> str:
+    if not isinstance(value, str):
+        raise ConfigError(key, value, "must be a string")
+    return value
+
+
+def _strings(value: Any, key: str) -> tuple[str, ...]:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(key, value, "must be an array of strings")
+    return tuple(value)
+
+
+def _number(value: Any, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ConfigError(key, value, "must be a finite number")
+    return float(value)
+
+
+def check_seeds(seeds: Any, key: str) -> None:
+    """Refuse a number of seeds that is not an integer from 1 to :data:`MAX_SEEDS`."""
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS:
+        raise ConfigError(key, seeds, f"must be an integer from 1 to {MAX_SEEDS}")
+
+
 def _set_dotted(table: dict[str, Any], key: str, value: Any) -> dict[str, Any]:
     out = copy.deepcopy(table)
     node = out
@@ -138,9 +177,11 @@ def _parse_scenarios(
     sweep key; a relative ``[base.estimator] calibration`` is taken from
     ``base_dir``, the experiment file's directory."""
     try:
-        base_table = as_table(parse_config(raw.get("base", {}), base_dir=base_dir))
+        base_table = as_table(parse_config(_table(raw.get("base", {}), "base"),
+                                           base_dir=base_dir))  # fmt: skip
     except ConfigError as exc:
-        raise ConfigError(f"base.{exc.key}", exc.value, exc.reason) from None
+        key = exc.key if exc.key == "base" else f"base.{exc.key}"
+        raise ConfigError(key, exc.value, exc.reason) from None
     scen_raw = raw.get("scenario", [{"name": "default"}])
     if not isinstance(scen_raw, list) or not scen_raw:
         raise ConfigError("scenario", scen_raw, "must be a non-empty array of tables")
@@ -148,23 +189,34 @@ def _parse_scenarios(
     values: list[float | None] = [None]
     sweep_key = None
     if sweep is not None:
-        sweep_key = sweep.get("key")
-        values = sweep.get("values")
-        if not isinstance(sweep_key, str) or not isinstance(values, list) or not values:
+        sweep_key = _table(sweep, "sweep").get("key")
+        swept = sweep.get("values")
+        if not (isinstance(sweep_key, str) and sweep_key and isinstance(swept, list) and swept):
             raise ConfigError("sweep", sweep, "needs key (a dotted config key) and values")
+        for i, v in enumerate(swept):
+            _number(v, f"sweep.values[{i}]")  # an integer stays one (a swept seed)
+        values = swept
+    if len(scen_raw) * len(values) > MAX_SCENARIOS:
+        raise ConfigError("scenario", f"{len(scen_raw)} scenarios x {len(values)} values",
+                          f"at most {MAX_SCENARIOS} scenarios")  # fmt: skip
     scenarios = []
     names: set[str] = set()
     for i, s in enumerate(scen_raw):
-        sname = s.get("name", f"scenario{i}")
+        _table(s, f"scenario[{i}]")
+        sname = _string(s.get("name", f"scenario{i}"), f"scenario[{i}].name")
         for k, v in s.items():
             if k not in {"name", "label", "config", "paper"}:
                 raise ConfigError(f"scenario.{sname}.{k}", v, "unknown key")
+        over_raw = _table(s.get("config", {}), f"scenario.{sname}.config")
+        paper_raw = _table(s.get("paper", {}), f"scenario.{sname}.paper")
+        paper = {k: _number(v, f"scenario.{sname}.paper.{k}") for k, v in paper_raw.items()}
+        label0 = _string(s.get("label", sname), f"scenario.{sname}.label")
         for value in values:
             full = f"{sname}@{value:g}" if value is not None else sname
             if full in names:
                 raise ConfigError("scenario.name", sname, "appears twice")
             names.add(full)
-            over = s.get("config", {})
+            over = over_raw
             if value is not None and sweep_key is not None:
                 over = _set_dotted(over, sweep_key, value)
             try:
@@ -174,8 +226,7 @@ def _parse_scenarios(
                 cfg = parse_config(over, default=base_table)
             except ConfigError as exc:
                 raise ConfigError(f"scenario.{sname}.{exc.key}", exc.value, exc.reason) from None
-            paper = {k: float(v) for k, v in s.get("paper", {}).items()}
-            label = str(s.get("label", sname))
+            label = label0
             if value is not None:
                 label = f"{label} @ {value:g}"
             scenarios.append(Scenario(full, label, cfg, paper, value))
@@ -194,7 +245,8 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
     for k, v in raw.items():
         if k not in known:
             raise ConfigError(k, v, "unknown section")
-    e = dict(raw.get("experiment", {}))
+    e = _table(raw.get("experiment", {}), "experiment")
+    _table(raw.get("base", {}), "base")
     allowed = {
         "name",
         "seeds",
@@ -210,11 +262,13 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
     for k, v in e.items():
         if k not in allowed:
             raise ConfigError(f"experiment.{k}", v, "unknown key")
-    name = e.get("name", Path(where).stem)
+    name = _string(e.get("name", Path(where).stem), "experiment.name")
+    # It names the output folder (runs/<name>-<time>): a name, not a path.
+    if not name or name.startswith(".") or any(c in name for c in "/\\\0"):
+        raise ConfigError("experiment.name", name, "must be a file name (no / or leading .)")
     seeds = e.get("seeds", 3)
-    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
-        raise ConfigError("experiment.seeds", seeds, "must be an integer >= 1")
-    estimators = tuple(e.get("estimators", ESTIMATOR_NAMES))
+    check_seeds(seeds, "experiment.seeds")
+    estimators = _strings(e.get("estimators", list(ESTIMATOR_NAMES)), "experiment.estimators")
     for est in estimators:
         if est not in ESTIMATOR_NAMES:
             raise ConfigError(
@@ -227,7 +281,8 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
     if not (
         isinstance(slip, list)
         and len(slip) == 3
-        and all(isinstance(v, int | float) and not isinstance(v, bool) and v >= 0 for v in slip)
+        and all(isinstance(v, int | float) and not isinstance(v, bool) for v in slip)
+        and all(0 <= v < math.inf for v in slip)
     ):
         raise ConfigError(
             "experiment.slip_std", slip, "must be 3 numbers >= 0 (m, m, rad per tick)"
@@ -238,7 +293,8 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
     task = e.get("task")
     if task is not None and (not isinstance(task, str) or not task):
         raise ConfigError("experiment.task", task, "must be a task file (config/tasks/*.toml)")
-    displays = tuple(e.get("displays", DISPLAY_MODES if task is not None else ()))
+    displays = _strings(e.get("displays", list(DISPLAY_MODES) if task is not None else []),
+                        "experiment.displays")  # fmt: skip
     for d in displays:
         if d not in DISPLAY_MODES:
             raise ConfigError("experiment.displays", d, f"not one of {', '.join(DISPLAY_MODES)}")
@@ -248,17 +304,17 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
     if task is not None:
         # Every scenario's operator drives the task; a bad file stops here.
         raw = copy.deepcopy(raw)
-        op = raw.setdefault("base", {}).setdefault("operator", {})
+        op = _table(raw.setdefault("base", {}).setdefault("operator", {}), "base.operator")
         op["source"] = driver
-        op.setdefault("task", {})["file"] = task
+        _table(op.setdefault("task", {}), "base.operator.task")["file"] = task
     here = Path(where)
     scenarios, sweep_key = _parse_scenarios(raw, here.resolve().parent if here.is_file() else None)
     return Experiment(
-        name=str(name),
+        name=name,
         seeds=seeds,
         estimators=estimators,
         baseline=baseline,
-        trajectory=str(e.get("trajectory", "raster")),
+        trajectory=_string(e.get("trajectory", "raster"), "experiment.trajectory"),
         slip_std=(float(slip[0]), float(slip[1]), float(slip[2])),
         moving_mean_steps=window,
         scenarios=tuple(scenarios),
@@ -271,15 +327,7 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
 
 def load_experiment(path: str | Path) -> Experiment:
     """Read and parse an experiment file."""
-    path = Path(path)
-    try:
-        with path.open("rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError("FILE", str(path), "file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("FILE", str(path), f"not valid TOML: {exc}") from None
-    return parse_experiment(raw, str(path))
+    return parse_experiment(read_toml(path, "FILE"), str(path))
 
 
 # -- one run ---------------------------------------------------------------------
@@ -1090,8 +1138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         exp = load_experiment(args.file)
         if args.seeds is not None:
-            if args.seeds < 1:
-                raise ConfigError("--seeds", args.seeds, "must be >= 1")
+            check_seeds(args.seeds, "--seeds")
             exp = Experiment(**{**exp.__dict__, "seeds": args.seeds})
         if args.driver is not None:
             if exp.task is None:
@@ -1100,10 +1147,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         recorded = read_trajectory(args.trajectory) if args.trajectory else None
         if recorded is None and exp.trajectory != "raster":
             recorded = read_trajectory(exp.trajectory)
+        out = args.out or Path("runs") / f"{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        try:
+            check_writable_dir(out.parent)  # before the runs, not after them
+        except FileError as exc:
+            raise ConfigError("--out", str(out), exc.reason) from None
     except (ConfigError, TrajectoryError) as exc:
         print(f"tp-experiment: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    out = args.out or Path("runs") / f"{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     t0 = time.monotonic()
     if exp.task is not None:
         try:

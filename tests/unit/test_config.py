@@ -3,12 +3,13 @@ key and the value."""
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
 import pytest
 
-from tp_common.config import ConfigError, load_config, parse_config
+from tp_common.config import ConfigError, check_operator_files, load_config, parse_config
 
 
 def test_user_file_names_only_what_differs(tmp_path: Path) -> None:
@@ -106,3 +107,144 @@ def test_ros2_defaults_keep_the_native_protocol() -> None:
     assert (cfg.ros2.domain_id, cfg.ros2.operator_domain_id, cfg.ros2.namespace) == (0, 1, "")
     assert cfg.ros2.cmd_vel_type == "geometry_msgs/msg/Twist"
     assert cfg.ros2.pose_type == "geometry_msgs/msg/PoseStamped"
+
+
+# -- bounds: what a configuration may make a process allocate or compute -------------
+
+
+BOX = {"name": "b", "center_m": [1.0, 1.0], "size_m": [0.5, 0.5, 0.5], "yaw_rad": 0.0,
+       "color_rgb": [0.5, 0.5, 0.5]}  # fmt: skip
+PERSON = {"name": "p", "path_m": [[0.0, 0.0], [1.0, 0.0]], "speed_mps": 0.5, "loop": True,
+          "radius_m": 0.2, "height_m": 1.7, "color_rgb": [1.0, 0.0, 0.0]}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("user", "key", "value"),
+    [
+        # A room 1e12 m wide hung the camera's renderer for minutes (issue 31).
+        ({"remote": {"room": {"size_m": [1e12, 1e12]}}}, "remote.room.size_m", (1e12, 1e12)),
+        ({"remote": {"room": {"origin_m": [-1e12, 0.0]}}}, "remote.room.origin_m", (-1e12, 0.0)),
+        ({"remote": {"room": {"origin_m": [900.0, 0.0], "size_m": [200.0, 5.0]}}},
+         "remote.room.size_m", (200.0, 5.0)),
+        ({"remote": {"room": {"wall_height_m": 1e9}}}, "remote.room.wall_height_m", 1e9),
+        ({"remote": {"room": {"boxes": [{**BOX, "size_m": [1e12, 1.0, 1.0]}]}}},
+         "remote.room.boxes[0].size_m", (1e12, 1.0, 1.0)),
+        ({"remote": {"room": {"boxes": [{**BOX, "center_m": [1e12, 0.0]}]}}},
+         "remote.room.boxes[0].center_m", (1e12, 0.0)),
+        ({"remote": {"room": {"people": [{**PERSON, "path_m": [[0.0, 0.0], [1e300, 0.0]]}]}}},
+         "remote.room.people[0].path_m", ((0.0, 0.0), (1e300, 0.0))),
+        ({"robot": {"base_length_m": 1e12}}, "robot.base_length_m", 1e12),
+        # 4e9 tried to allocate 89 GiB (issue 31).
+        ({"estimator": {"horizon_steps": 4_000_000_000}}, "estimator.horizon_steps",
+         4_000_000_000),
+        ({"estimator": {"horizon_steps": 2001}}, "estimator.horizon_steps", 2001),
+        # A delay this long derives a horizon of a million ticks.
+        ({"channel": {"downlink": {"delay": {"model": "constant", "mean_s": 1000.0}}}},
+         "estimator.horizon_steps", 0),
+        # 2**63 - 1 legs were accepted, and planned leg by leg (issue 31).
+        ({"operator": {"raster": {"legs": 2**63 - 1}}}, "operator.raster.legs", 2**63 - 1),
+        ({"operator": {"raster": {"leg_m": 1e12}}}, "operator.raster.leg_m", 1e12),
+        # A scan at a micrometre a second would take a year, planned a command a tick.
+        ({"operator": {"raster": {"linear_mps": 1e-6}}}, "operator.raster.legs", 4),
+        ({"remote": {"rate_hz": 1e9, "truth_rate_hz": 1e9}}, "remote.rate_hz", 1e9),
+        ({"operator": {"rate_hz": 1e9, "command_rate_hz": 50.0}}, "operator.rate_hz", 1e9),
+        # numpy's default_rng refused them at run time.
+        ({"remote": {"seed": -1}}, "remote.seed", -1),
+        ({"channel": {"seed": -1}}, "channel.seed", -1),
+        ({"operator": {"ui": {"speed_steps": [1.0] * 1001}}}, "operator.ui.speed_steps",
+         "1001 items"),
+        # A section that is not a table crashed the steps conversion.
+        ({"remote": 5}, "remote", 5),
+    ],
+)  # fmt: skip
+def test_sizes_and_counts_are_bounded(user: dict, key: str, value: object) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(user)
+    assert (info.value.key, info.value.value) == (key, value)
+    assert "\n" not in str(info.value)
+
+
+def test_the_bounds_keep_what_the_shipped_runs_use() -> None:
+    cfg = parse_config({"estimator": {"horizon_steps": 2000},
+                        "operator": {"raster": {"legs": 40}},
+                        "remote": {"room": {"origin_m": [-500.0, -500.0],
+                                            "size_m": [1000.0, 1000.0]}}})  # fmt: skip
+    assert cfg.estimator.horizon_steps == 2000
+    # A delay of 1 s still derives its horizon (the sweep's longest).
+    parse_config({"channel": {"downlink": {"delay": {"model": "gaussian", "mean_s": 1.0,
+                                                     "std_s": 0.01}}}})  # fmt: skip
+
+
+# -- files the configuration names: read bounded, one line when they cannot be ------
+
+
+def _bad_files(tmp_path: Path) -> dict[str, Path]:
+    """Files no configuration may be: a directory, an endless device, a FIFO with
+    no writer, a symlink loop, bytes that are not UTF-8, a file too big, a missing one."""
+    (tmp_path / "dir").mkdir()
+    os.mkfifo(tmp_path / "fifo")
+    (tmp_path / "loop").symlink_to(tmp_path / "loop2")
+    (tmp_path / "loop2").symlink_to(tmp_path / "loop")
+    (tmp_path / "binary").write_bytes(b"\xff\xfe\x00\x01" * 64)
+    (tmp_path / "big").write_text("# " + "x" * (1 << 20) + "\n")
+    return {
+        "directory": tmp_path / "dir",
+        "device": Path("/dev/zero"),
+        "fifo": tmp_path / "fifo",
+        "symlink loop": tmp_path / "loop",
+        "binary": tmp_path / "binary",
+        "too big": tmp_path / "big",
+        "missing": tmp_path / "missing",
+    }
+
+
+def test_a_config_path_that_is_not_a_config_file_is_one_line(tmp_path: Path) -> None:
+    for what, path in _bad_files(tmp_path).items():
+        with pytest.raises(ConfigError) as info:
+            load_config(path)
+        assert (info.value.key, info.value.value) == ("--config", str(path)), what
+        assert "\n" not in str(info.value), what
+
+
+def test_files_the_config_names_are_read_bounded(tmp_path: Path) -> None:
+    """A calibration, a task or a trace of /dev/zero read until memory ran out
+    (issue 31); each bad file is now one ConfigError naming the key."""
+    for what, path in _bad_files(tmp_path).items():
+        for user, key in (
+            ({"estimator": {"calibration": str(path)}}, "estimator.calibration"),
+            ({"operator": {"task": {"file": str(path)}}}, "operator.task.file"),
+            ({"channel": {"downlink": {"delay": {"model": "trace", "trace_file": str(path)}}}},
+             "channel.downlink.delay.trace_file"),
+        ):  # fmt: skip
+            with pytest.raises(ConfigError) as info:
+                parse_config(user)
+            assert (info.value.key, info.value.value) == (key, str(path)), (what, key)
+            assert "\n" not in str(info.value), (what, key)
+
+
+def test_a_toml_file_nested_too_deeply_is_refused(tmp_path: Path) -> None:
+    f = tmp_path / "deep.toml"
+    f.write_text("[remote]\nseed = " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ConfigError, match="nested deeper"):
+        load_config(f)
+    f.write_text("[remote]\nseed = " + "[" * 40 + "]" * 40 + "\n")
+    with pytest.raises(ConfigError, match="nested deeper"):
+        load_config(f)
+
+
+def test_the_operator_files_are_checked_and_nothing_is_made(tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("x")
+    for out_dir in (tmp_path / "afile" / "runs", Path("/proc/tp-no-such/runs")):
+        cfg = parse_config({"operator": {"out_dir": str(out_dir)}})
+        with pytest.raises(ConfigError) as info:
+            check_operator_files(cfg)
+        assert (info.value.key, info.value.value) == ("operator.out_dir", str(out_dir))
+    fresh = tmp_path / "new" / "runs"
+    check_operator_files(parse_config({"operator": {"out_dir": str(fresh)}}))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # nothing made, or left
+    missing = tmp_path / "missing.csv"
+    cfg = parse_config({"operator": {"source": "waypoints", "out_dir": str(fresh),
+                                     "waypoints": {"file": str(missing)}}})  # fmt: skip
+    with pytest.raises(ConfigError) as info:
+        check_operator_files(cfg)
+    assert (info.value.key, info.value.value) == ("operator.waypoints.file", str(missing))

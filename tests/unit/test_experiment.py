@@ -118,3 +118,43 @@ def test_an_estimator_gives_the_same_estimates_run_alone_or_with_the_others() ->
     for n in names:
         alone = run_estimators(estimators([n]), traj, arrivals)[n]
         np.testing.assert_array_equal(alone, together[n], err_msg=n)
+
+
+@pytest.mark.parametrize(
+    ("raw", "key"),
+    [
+        ({"experiment": 5}, "experiment"),
+        ({"experiment": {"estimators": 5}}, "experiment.estimators"),
+        ({"experiment": {"name": {"a": 1}}}, "experiment.name"),
+        ({"experiment": {"name": "../../elsewhere"}}, "experiment.name"),
+        ({"experiment": {"trajectory": 5}}, "experiment.trajectory"),
+        ({"experiment": {"seeds": 10**18}}, "experiment.seeds"),
+        ({"experiment": {"slip_std": [float("inf"), 0.0, 0.0]}}, "experiment.slip_std"),
+        ({"experiment": {"task": "config/tasks/course.toml", "displays": 5}},
+         "experiment.displays"),
+        ({"experiment": {"task": "/dev/zero"}}, "base.operator.task.file"),
+        ({"base": 5}, "base"),
+        ({"base": {"remote": {"room": {"size_m": [1e12, 1e12]}}}}, "base.remote.room.size_m"),
+        ({"scenario": [1]}, "scenario[0]"),
+        ({"scenario": [{"name": ["a"]}]}, "scenario[0].name"),
+        ({"scenario": [{"name": "a", "config": 5}]}, "scenario.a.config"),
+        ({"scenario": [{"name": "a", "paper": {"x": "y"}}]}, "scenario.a.paper.x"),
+        ({"scenario": [{"name": "a", "label": {"x": 1}}]}, "scenario.a.label"),
+        ({"sweep": 5}, "sweep"),
+        ({"sweep": {"key": "remote.seed", "values": ["a"]}}, "sweep.values[0]"),
+        ({"sweep": {"key": "remote.seed", "values": list(range(100_000))}}, "scenario"),
+        ({"scenario": [{"name": f"s{i}"} for i in range(100_000)]}, "scenario"),
+    ],
+)  # fmt: skip
+def test_a_bad_experiment_file_is_one_config_error_naming_the_key(raw: dict, key: str) -> None:
+    """Wrong types crashed the parser (TypeError, AttributeError, ValueError), and
+    100 000 scenarios or seeds were taken on (each scenario a whole config)."""
+    with pytest.raises(ex.ConfigError) as info:
+        ex.parse_experiment(raw)
+    assert info.value.key == key
+    assert "\n" not in str(info.value)
+
+
+def test_a_swept_integer_key_keeps_its_values_integers() -> None:
+    exp = ex.parse_experiment({"sweep": {"key": "remote.seed", "values": [1, 2]}})
+    assert [sc.cfg.remote.seed for sc in exp.scenarios] == [1, 2]

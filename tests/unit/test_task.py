@@ -301,3 +301,20 @@ def test_the_move_and_wait_driver_waits_for_a_frozen_display() -> None:
     assert d.next(np.zeros(3), Shown(np.zeros(3), 0.02, 0.6, 0.0)) == (0.0, 0.0)
     assert isinstance(d, MoveAndWaitDriver) and d.stops == 1
     assert d.next(np.zeros(3), Shown(np.zeros(3), 0.04, 0.0, 0.0))[0] > 0
+
+
+def test_a_task_file_is_read_bounded_and_its_sizes_are_too(tmp_path: Path) -> None:
+    """A task file of /dev/zero read until memory ran out (issue 31)."""
+    for path in (Path("/dev/zero"), tmp_path):
+        with pytest.raises(ConfigError) as info:
+            read_task(path)
+        assert (info.value.key, info.value.value) == ("operator.task.file", str(path))
+    bad = tmp_path / "far.toml"
+    bad.write_text("[task]\nwaypoints = [[1.0, 0.0], [1e12, 0.0]]\n")
+    with pytest.raises(ConfigError, match=r"task\.waypoints\[1\]"):
+        read_task(bad)
+    box = ('{ name = "b", center_m = [1.0, 1.0], size_m = [0.1, 0.1, 0.1], yaw_rad = 0.0, '
+           "color_rgb = [0.5, 0.5, 0.5] }")  # fmt: skip
+    bad.write_text(f"boxes = [{', '.join([box] * 1001)}]\n[task]\nwaypoints = [[1.0, 0.0]]\n")
+    with pytest.raises(ConfigError, match=r"boxes = '1001 items': at most 1000"):
+        read_task(bad)

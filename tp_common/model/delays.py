@@ -16,6 +16,8 @@ from typing import ClassVar
 import numpy as np
 from scipy import stats
 
+from tp_common.files import MAX_CSV_BYTES, FileError, read_text
+
 
 class DelayModel(ABC):
     """A distribution of one-way delays, in seconds."""
@@ -246,8 +248,8 @@ class TraceDelay(DelayModel):
 
     def __init__(self, delays_s: np.ndarray, mode: str = "loop") -> None:
         d = np.asarray(delays_s, dtype=float).reshape(-1)
-        if d.size == 0 or not np.all(np.isfinite(d)) or np.any(d < 0):
-            raise ValueError("a trace needs at least one finite delay >= 0")
+        if d.size == 0 or not np.all(np.isfinite(d)) or np.any(d < 0) or np.any(d > MAX_DELAY_S):
+            raise ValueError(f"a trace needs at least one delay, each from 0 to {MAX_DELAY_S:g} s")
         if mode not in TRACE_MODES:
             raise ValueError(f"trace mode must be one of {', '.join(TRACE_MODES)}")
         self.delays_s = d
@@ -257,19 +259,27 @@ class TraceDelay(DelayModel):
 
     @classmethod
     def from_csv(cls, path: str, mode: str = "loop") -> TraceDelay:
-        """Read a trace: one delay (s) per row, first column; a header row is allowed."""
+        """Read a trace: one delay (s) per row, first column; a header row is allowed.
+
+        Raises
+        ------
+        FileError
+            The file cannot be read or is larger than
+            :data:`~tp_common.files.MAX_CSV_BYTES` (:func:`tp_common.files.read_text`).
+        ValueError
+            A row that is not a number, or delays :meth:`__init__` refuses.
+        """
         rows: list[float] = []
-        with open(path, encoding="utf-8") as f:
-            for i, line in enumerate(f):
-                cell = line.split(",")[0].strip()
-                if not cell:
-                    continue
-                try:
-                    rows.append(float(cell))
-                except ValueError:
-                    if i == 0:
-                        continue  # header
-                    raise ValueError(f"{path}: row {i + 1}: not a number: {cell!r}") from None
+        for i, line in enumerate(read_text(path, MAX_CSV_BYTES).splitlines()):
+            cell = line.split(",")[0].strip()
+            if not cell:
+                continue
+            try:
+                rows.append(float(cell))
+            except ValueError:
+                if i == 0:
+                    continue  # header
+                raise ValueError(f"{path}: row {i + 1}: not a number: {cell!r}") from None
         return cls(np.array(rows), mode)
 
     def sample(self, rng: np.random.Generator) -> float:
@@ -345,8 +355,8 @@ def make_delay(
             raise ValueError("a trace delay needs trace_file")
         try:
             return TraceDelay.from_csv(trace_file, trace_mode)
-        except OSError as exc:
-            raise ValueError(f"cannot read trace_file: {exc.strerror}") from None
+        except FileError as exc:
+            raise ValueError(f"cannot read trace_file: {exc.reason}") from None
     try:
         built = _make_parametric(model, mean_s, std_s, shape, scale_s)
         # Parameters in range one by one can still make a model whose derived
