@@ -124,6 +124,46 @@ class TruthRecord(NamedTuple):
     step: np.ndarray
 
 
+class _TruthArrays:
+    """:class:`TruthRecord` of a growing list of truth rows (arrival order), kept
+    as arrays: each :meth:`update` converts only the rows added since the last
+    (a Python loop over a 10-minute run's 300,000 rows took a snapshot 0.8 s),
+    and sorts by stamp only when the new rows do not follow the old ones."""
+
+    def __init__(self) -> None:
+        self._n = 0
+        self._numbers: dict[str, int] = {}
+        empty = np.zeros(0, dtype=np.int64)
+        self._record = TruthRecord(empty, np.zeros((0, 3)), empty, empty, empty)
+
+    def update(self, rows: list[tuple[int, float, float, float, int, str, int]]) -> TruthRecord:
+        """The record of ``rows`` (which only ever grows), in stamp order."""
+        new = rows[self._n :]
+        if not new:
+            return self._record
+        self._n += len(new)
+        numbers = self._numbers
+        for r in new:  # sessions numbered in the order they were received
+            numbers.setdefault(r[5], len(numbers))
+        chunk = TruthRecord(
+            np.array([r[0] for r in new], dtype=np.int64),
+            np.array([r[1:4] for r in new], dtype=float),
+            np.array([r[4] for r in new], dtype=np.int64),
+            np.array([numbers[r[5]] for r in new], dtype=np.int64),
+            np.array([r[6] for r in new], dtype=np.int64),
+        )
+        old = self._record
+        in_order = bool(np.all(np.diff(chunk.stamp_ns) >= 0)) and (
+            len(old.stamp_ns) == 0 or chunk.stamp_ns[0] >= old.stamp_ns[-1]
+        )
+        merged = TruthRecord(*(np.concatenate([a, b]) for a, b in zip(old, chunk, strict=True)))
+        if not in_order:
+            order = np.argsort(merged.stamp_ns, kind="stable")
+            merged = TruthRecord(*(a[order] for a in merged))
+        self._record = merged
+        return merged
+
+
 @dataclass(frozen=True)
 class TickInput:
     """What arrived since the last tick (all optional)."""
@@ -381,6 +421,7 @@ class OperatorLoop:
         #: Ground truth received: (stamp_ns, x, y, yaw, cmd_seq, sender, step),
         #: in arrival order (``sender``: the robot's session).
         self.truth: list[tuple[int, float, float, float, int, str, int]] = []
+        self._truth_arrays = _TruthArrays()
         #: The commands sent (linear, angular), by seq.
         self.commands: list[tuple[float, float]] = []
         #: Landing poses drawn: (seq of the command, x, y).
@@ -508,21 +549,12 @@ class OperatorLoop:
         return t.stamp_ns, t.pose, t.cmd_seq
 
     def truth_record(self) -> TruthRecord:
-        """The truth received, in stamp order, with the robot's session of each sample."""
-        rows = sorted(self.truth)
-        if not rows:
-            empty = np.zeros(0, dtype=np.int64)
-            return TruthRecord(empty, np.zeros((0, 3)), empty, empty, empty)
-        numbers: dict[str, int] = {}
-        for r in self.truth:  # numbered in the order they were received
-            numbers.setdefault(r[5], len(numbers))
-        return TruthRecord(
-            np.array([r[0] for r in rows], dtype=np.int64),
-            np.array([r[1:4] for r in rows], dtype=float),
-            np.array([r[4] for r in rows], dtype=np.int64),
-            np.array([numbers[r[5]] for r in rows], dtype=np.int64),
-            np.array([r[6] for r in rows], dtype=np.int64),
-        )
+        """The truth received, in stamp order, with the robot's session of each sample.
+
+        Built incrementally: only the rows received since the last call are
+        converted, so that ``metrics.json``'s snapshots cost the loop the new
+        rows, not the whole run's."""
+        return self._truth_arrays.update(self.truth)
 
     # -- the parts of a wake-up -----------------------------------------------------
 

@@ -585,7 +585,7 @@ def _snapshot(loop: OperatorLoop, station: _Station) -> None:
     """``metrics.json`` as the run stands now, marked ``"ended": "running"`` (the
     run guard marks it ``crashed`` if the operator dies before its end)."""
     t0 = time.perf_counter()
-    summary = _summary(loop, station, evaluate(loop), "running")
+    summary = _summary(loop, station, evaluate(loop, trajectory=False), "running")
     try:
         jsonio.write_atomic(station.run_dir / METRICS_NAME, summary)
     except OSError as exc:

@@ -62,9 +62,12 @@ BACK_FLOOR_MM = 1.0
 AFTER_S = 5.0
 
 
-def evaluate(loop: OperatorLoop) -> Evaluation:
+def evaluate(loop: OperatorLoop, *, trajectory: bool = True) -> Evaluation:
     """Errors of ``loop``'s estimates against the truth it received; the ticks
-    with no truth of the session the estimators followed left out."""
+    with no truth of the session the estimators followed left out. Without
+    ``trajectory`` (``metrics.json``'s snapshots) the run is not rebuilt as a
+    trajectory: that takes a Python step of the drive limiter per tick, and
+    the rest is vectorised."""
     rec, dt = loop.recorder, loop.dt_s
     n = rec.n
     truth = loop.truth_record()
@@ -87,7 +90,7 @@ def evaluate(loop: OperatorLoop) -> Evaluation:
     # longest stretch with truth (a trajectory cannot jump a gap).
     ok = np.all(np.isfinite(ref), axis=1)
     first_ok, last_ok = longest_run(ok)
-    if last_ok - first_ok >= 2:
+    if trajectory and last_ok - first_ok >= 2:
         seg = slice(first_ok, last_ok)
         applied = applied_from_truth(loop, truth_t, truth_cmd)
         traj = Trajectory(ref[seg], applied[seg][:-1], dt)
@@ -209,12 +212,19 @@ def landing_rmse_mm(
     if not landings or len(truth_cmd) < 2:
         return math.nan
     applied = np.maximum.accumulate(truth_cmd)
-    errs = []
-    for s, x, y in landings:
-        i = int(np.searchsorted(applied, s, side="left"))
-        if 1 <= i < len(applied) and (segments is None or segments[i - 1] == segments[i]):
-            errs.append(math.hypot(truth[i - 1, 0] - x, truth[i - 1, 1] - y))
-    return float(np.sqrt(np.mean(np.square(errs))) * 1e3) if errs else math.nan
+    drawn = np.array(landings, dtype=float).reshape(-1, 3)
+    i = np.searchsorted(applied, drawn[:, 0].astype(np.int64), side="left")
+    ok = (i >= 1) & (i < len(applied))
+    i = i[ok]
+    if segments is not None:
+        same = segments[i - 1] == segments[i]
+        i, drawn = i[same], drawn[ok][same]
+    else:
+        drawn = drawn[ok]
+    if len(i) == 0:
+        return math.nan
+    errs = np.hypot(truth[i - 1, 0] - drawn[:, 1], truth[i - 1, 1] - drawn[:, 2])
+    return float(np.sqrt(np.mean(np.square(errs))) * 1e3)
 
 
 def applied_from_truth(

@@ -152,3 +152,30 @@ def test_timeline_takes_a_measured_delay_until_echoes_come() -> None:
     assert tl.delay_ticks == 40
     tl.assume(0.1)
     assert tl.delay_ticks == 40
+
+
+def test_the_truth_record_built_a_chunk_at_a_time_is_the_whole_one_sorted() -> None:
+    """``OperatorLoop.truth_record`` converts only the rows new since its last
+    call (the snapshots of metrics.json): it must equal the record of all rows
+    sorted by stamp, whatever the chunks and their order."""
+    from operator_site.loop import _TruthArrays
+
+    rng = np.random.default_rng(5)
+    rows: list[tuple[int, float, float, float, int, str, int]] = []
+    arrays = _TruthArrays()
+    stamp = 10**18
+    for chunk in range(40):
+        n = int(rng.integers(0, 30))
+        late = chunk % 7 == 3  # a batch stamped before the newest already kept
+        for k in range(n):
+            stamp += int(rng.integers(1, 3_000_000))
+            s = stamp - 50_000_000 if late else stamp
+            session = "a" if chunk < 20 else "b"
+            rows.append((s, *rng.normal(size=3).tolist(), chunk, session, chunk * 100 + k))
+        got = arrays.update(rows)
+        want = sorted(rows, key=lambda r: r[0])
+        np.testing.assert_array_equal(got.stamp_ns, [r[0] for r in want])
+        np.testing.assert_array_equal(got.pose, np.array([r[1:4] for r in want]).reshape(-1, 3))
+        np.testing.assert_array_equal(got.cmd_seq, [r[4] for r in want])
+        np.testing.assert_array_equal(got.session, [0 if r[5] == "a" else 1 for r in want])
+        np.testing.assert_array_equal(got.step, [r[6] for r in want])
