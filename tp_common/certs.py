@@ -209,13 +209,16 @@ def _new_key() -> ec.EllipticCurvePrivateKey:
     return ec.generate_private_key(ec.SECP256R1())
 
 
-def _make_ca(days: int) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+def make_ca(
+    days: int, common_name: str = CA_NAME
+) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """A self-signed CA certificate named ``common_name``, valid ``days``, and its key."""
     key = _new_key()
     now = datetime.datetime.now(datetime.UTC)
     cert = (
         x509.CertificateBuilder()
-        .subject_name(_name(CA_NAME))
-        .issuer_name(_name(CA_NAME))
+        .subject_name(_name(common_name))
+        .issuer_name(_name(common_name))
         .public_key(key.public_key())
         .serial_number(x509.random_serial_number())
         .not_valid_before(now - datetime.timedelta(minutes=5))
@@ -241,18 +244,26 @@ def _make_ca(days: int) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
     return cert, key
 
 
-def _issue(
+def issue(
     common_name: str,
     hosts: Sequence[str],
     ca_cert: x509.Certificate,
     ca_key: ec.EllipticCurvePrivateKey,
     days: int,
+    not_after: datetime.datetime | None = None,
 ) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    """A certificate for ``common_name`` (server and client use, valid for ``hosts``)
+    signed by ``ca_cert``, and its key; valid ``days``, or until ``not_after`` if
+    that is sooner, and never beyond the CA."""
     key = _new_key()
     now = datetime.datetime.now(datetime.UTC)
     # A chain is invalid once its CA has expired, so a longer validity would
     # only promise what it cannot keep (this matters for ``add`` to an older CA).
-    not_after = min(now + datetime.timedelta(days=days), ca_cert.not_valid_after_utc)
+    not_after = min(
+        now + datetime.timedelta(days=days),
+        ca_cert.not_valid_after_utc,
+        *(() if not_after is None else (not_after,)),
+    )
     cert = (
         x509.CertificateBuilder()
         .subject_name(_name(common_name))
@@ -294,11 +305,13 @@ def _issue(
     return cert, key
 
 
-def _cert_pem(cert: x509.Certificate) -> bytes:
+def cert_pem(cert: x509.Certificate) -> bytes:
+    """``cert`` as PEM."""
     return cert.public_bytes(serialization.Encoding.PEM)
 
 
-def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
+def key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
+    """``key`` as unencrypted PKCS#8 PEM."""
     return key.private_bytes(
         serialization.Encoding.PEM,
         serialization.PrivateFormat.PKCS8,
@@ -497,14 +510,14 @@ def _load_ca(dir_fd: int, outdir: Path) -> tuple[x509.Certificate, ec.EllipticCu
         has expired.
     """
     cert_path, key_path = outdir / CA_CERT_FILE, outdir / CA_KEY_FILE
-    cert_pem = _read(dir_fd, outdir, CA_CERT_FILE)
-    key_pem = _read(dir_fd, outdir, CA_KEY_FILE)
+    cert_bytes = _read(dir_fd, outdir, CA_CERT_FILE)
+    key_bytes = _read(dir_fd, outdir, CA_KEY_FILE)
     try:
-        cert = x509.load_pem_x509_certificate(cert_pem)
+        cert = x509.load_pem_x509_certificate(cert_bytes)
     except ValueError:
         raise CertsError(f"{cert_path} is not a PEM certificate") from None
     try:
-        key = serialization.load_pem_private_key(key_pem, password=None)
+        key = serialization.load_pem_private_key(key_bytes, password=None)
     except TypeError:
         raise CertsError(f"{key_path} is encrypted: tp-certs reads unencrypted keys") from None
     except (ValueError, UnsupportedAlgorithm):
@@ -593,15 +606,15 @@ def _identity_contents(
 ) -> list[_File]:
     """The certificate, key and Zenoh config of identity ``name`` in ``absdir`` (absolute)."""
     ident = identity_files(absdir, name)
-    cert, key = _issue(name, (*DEFAULT_HOSTS, *hosts), ca_cert, ca_key, days)
+    cert, key = issue(name, (*DEFAULT_HOSTS, *hosts), ca_cert, ca_key, days)
     if name == ROUTER_IDENTITY:
         template, tls_keys = example_config_path(ROUTER_TEMPLATE), ROUTER_TLS_KEYS
     else:
         template, tls_keys = example_config_path(CLIENT_TEMPLATE), CLIENT_TLS_KEYS
     text = identity_zenoh_config(template, tls_keys, (absdir / CA_CERT_FILE, ident.cert, ident.key))
     return [
-        _File(ident.cert.name, _cert_pem(cert), PUBLIC_MODE),
-        _File(ident.key.name, _key_pem(key), KEY_MODE),
+        _File(ident.cert.name, cert_pem(cert), PUBLIC_MODE),
+        _File(ident.key.name, key_pem(key), KEY_MODE),
         _File(ident.zenoh_config.name, text.encode(), PUBLIC_MODE),
     ]
 
@@ -649,10 +662,10 @@ def generate(
             dir_fd, outdir, [CA_CERT_FILE, CA_KEY_FILE, *_identity_names(unique)], force, _HINT_FULL
         )
         absdir = outdir.resolve()  # outdir itself is no link; only its parents resolve
-        ca_cert, ca_key = _make_ca(days)
+        ca_cert, ca_key = make_ca(days)
         files = [
-            _File(CA_CERT_FILE, _cert_pem(ca_cert), PUBLIC_MODE),
-            _File(CA_KEY_FILE, _key_pem(ca_key), KEY_MODE),
+            _File(CA_CERT_FILE, cert_pem(ca_cert), PUBLIC_MODE),
+            _File(CA_KEY_FILE, key_pem(ca_key), KEY_MODE),
         ]
         for name in unique:
             files += _identity_contents(absdir, name, hosts, ca_cert, ca_key, days)

@@ -28,12 +28,23 @@ with the count of the others, and at most :data:`AUDIT_LINES_PER_S` lines a
 second in all (:class:`DenialAudit`). Zenoh reports its decisions only in its
 own log, so the router reads that log back (:class:`AclAuditTap`, which says
 how and why); the identity comes from Zenoh's link events, not from the log.
+
+TLS front
+---------
+On its ``tls/`` endpoints the router does the TLS handshakes itself and hands
+Zenoh only connections whose handshake completed
+(:mod:`tp_common.tlsfront`, which says why): a client that stalls or fails
+its handshake, with or without a certificate, then delays no one else.
+``--direct-tls`` listens with Zenoh's own TLS listener instead (for
+comparison; docs/security.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import fcntl
+import json
 import logging
 import math
 import os
@@ -64,7 +75,15 @@ from tp_common.session import (
     SessionError,
     build_zenoh_config,
     endpoints_for,
+    free_port,
     open_session,
+)
+from tp_common.tlsfront import (
+    INTERNAL_HOST,
+    FrontError,
+    FrontLimits,
+    TlsFront,
+    tls_listen_endpoints,
 )
 
 PROG = "tp-router"
@@ -91,10 +110,21 @@ AUDIT_HOLD_S = 1.0
 AUDIT_KEY_CHARS = 200
 #: The audit's "action" for an identity no ACL subject matches.
 UNMATCHED = "any request"
+#: Ports tried for Zenoh's internal TLS listener (another process may take a free one first).
+INTERNAL_PORT_TRIES = 5
 
 
-def serve(zcfg: ZenohConfig, stop: StopFlag) -> None:
+def serve(
+    zcfg: ZenohConfig,
+    stop: StopFlag,
+    *,
+    direct_tls: bool = False,
+    front_limits: FrontLimits | None = None,
+) -> None:
     """Run a Zenoh router described by ``zcfg`` until ``stop`` is set.
+
+    Its ``tls/`` endpoints are served by a :class:`~tp_common.tlsfront.TlsFront`
+    (limited by ``front_limits``), or with ``direct_tls`` by Zenoh's own listener.
 
     Raises
     ------
@@ -104,16 +134,26 @@ def serve(zcfg: ZenohConfig, stop: StopFlag) -> None:
     log = logging.getLogger(PROG)
     conf = build_zenoh_config(zcfg, ROUTER_ROLE)
     acl = conf.get_json("access_control/enabled") == "true"
+    tls_eps, other_eps = tls_listen_endpoints(_listen_endpoints(conf))
+    front = None
+    if tls_eps and not direct_tls:
+        try:
+            link_tls = json.loads(conf.get_json("transport/link/tls"))
+            front = TlsFront(tls_eps, link_tls, front_limits or FrontLimits(), log)
+        except FrontError as exc:
+            raise SessionError(str(exc)) from None
     # Reading Zenoh's log starts before the router listens: a client may join,
     # and be denied, in its first millisecond.
-    tap = AclAuditTap(log) if acl else None
+    tap = AclAuditTap(log, front.client_of if front else None) if acl else None
     if tap is not None:
         tap.start()
     elif os.environ.get("RUST_LOG"):
         zenoh.try_init_log_from_env()
     try:
-        session = open_session(zcfg, ROUTER_ROLE)
+        session, internal_port = _open(zcfg, front, other_eps)
     except SessionError:
+        if front is not None:
+            front.stop()
         if tap is not None:
             tap.stop()
         raise
@@ -122,13 +162,22 @@ def serve(zcfg: ZenohConfig, stop: StopFlag) -> None:
         _check_fd_limit(log, int(conf.get_json("transport/unicast/accept_pending")))
         if tap is not None:
             tap.watch(session)
-        where = (
-            ", ".join(endpoints_for(zcfg, ROUTER_ROLE).listen)
-            if not zcfg.config_file or zcfg.listen
-            else f"the endpoints of {zcfg.config_file}"
-        )
+        if front is not None:
+            try:
+                front.start(internal_port)
+            except FrontError as exc:
+                raise SessionError(str(exc)) from None
+            where = ", ".join([*front.bound, *other_eps])
+            how = f" (TLS handshakes in tp-router, then Zenoh on {INTERNAL_HOST}:{internal_port})"
+        else:
+            where = (
+                ", ".join(endpoints_for(zcfg, ROUTER_ROLE).listen)
+                if not zcfg.config_file or zcfg.listen
+                else f"the endpoints of {zcfg.config_file}"
+            )
+            how = ""
         audit = "; denied requests are logged" if acl else ""
-        log.info("routing on %s (zid %s)%s; Ctrl-C stops", where, session.info.zid(), audit)
+        log.info("routing on %s%s (zid %s)%s; Ctrl-C stops", where, how, session.info.zid(), audit)
         # In slices: Python runs a signal's handler only in the main thread, and
         # only once it runs again; Zenoh's threads or the audit's may take the
         # signal from the kernel while this one sleeps (~1 in 20 runs did).
@@ -142,8 +191,48 @@ def serve(zcfg: ZenohConfig, stop: StopFlag) -> None:
             # Zenoh gives up closing a link after its own timeout (e.g. a client
             # that vanished mid-handshake); the process ends either way.
             log.warning("closing the session: %s", exc)
+        if front is not None:
+            front.stop()
+            c = front.counts
+            log.info(
+                "TLS front: %d connections forwarded; handshakes %d failed, %d timed out, "
+                "%d dropped as the oldest pending",
+                c.forwarded,
+                c.failed,
+                c.timed_out,
+                c.dropped,
+            )
         if tap is not None:
             tap.stop()
+
+
+def _listen_endpoints(conf: zenoh.Config) -> list[str]:
+    """The endpoints a router of ``conf`` listens on (a per-mode map's router entry)."""
+    eps = json.loads(conf.get_json("listen/endpoints"))
+    if isinstance(eps, dict):
+        eps = eps.get("router", [])
+    return [str(e) for e in eps]
+
+
+def _open(
+    zcfg: ZenohConfig, front: TlsFront | None, other_eps: list[str]
+) -> tuple[zenoh.Session, int]:
+    """The router's session, and the port of Zenoh's internal TLS listener (0: none).
+
+    With a front, Zenoh listens on ``other_eps`` and on an internal TLS endpoint
+    on a free loopback port, tried again on another if that one is taken meanwhile.
+    """
+    if front is None:
+        return open_session(zcfg, ROUTER_ROLE), 0
+    for attempt in range(INTERNAL_PORT_TRIES):
+        port = free_port(INTERNAL_HOST)
+        listen = (*other_eps, front.internal_endpoint(port))
+        try:
+            return open_session(dataclasses.replace(zcfg, listen=listen), ROUTER_ROLE), port
+        except SessionError as exc:
+            if "address already in use" not in str(exc) or attempt + 1 == INTERNAL_PORT_TRIES:
+                raise
+    raise AssertionError("unreachable")
 
 
 def _check_fd_limit(log: logging.Logger, accept_pending: int) -> None:
@@ -419,16 +508,19 @@ class LinkRegistry:
     denial may be read after its session left.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, client_of: Callable[[str], str | None] | None = None) -> None:
         self._lock = threading.Lock()
         self._names: LruDict[str, str] = LruDict(AUDIT_MAX_KEYS)
+        self._client_of = client_of
 
     def on_event(self, event: zenoh.LinkEvent) -> None:
         """Zenoh's callback for a link added or removed."""
         link = event.link
         zid = str(link.zid)
         who = link.auth_identifier
-        name = f"{_printable(who)} (zid {zid}, {link.dst})" if who else f"zid {zid} ({link.dst})"
+        # Behind the TLS front a link comes from the front: name the client's address.
+        where = (self._client_of(link.dst) if self._client_of else None) or link.dst
+        name = f"{_printable(who)} (zid {zid}, {where})" if who else f"zid {zid} ({where})"
         with self._lock:
             self._names.put(zid, name)
 
@@ -573,7 +665,9 @@ class AclAuditTap:
     :data:`ACL_TARGET` at TRACE, and a thread reads the pipe: lines of the
     access control feed the audit; every other line (what ``RUST_LOG`` asked
     for, and anything else written to stdout) goes on to the real stdout.
-    Identities come from Zenoh's link events (:class:`LinkRegistry`).
+    Identities come from Zenoh's link events (:class:`LinkRegistry`), and the
+    addresses, behind the TLS front, from ``client_of`` (the front's
+    :meth:`~tp_common.tlsfront.TlsFront.client_of`).
 
     Costs: Zenoh formats one line per routed message and the thread parses
     those of requests (egress lines are dropped unparsed): about 4 % of a core
@@ -582,9 +676,11 @@ class AclAuditTap:
     survives bad lines, and gives descriptor 1 back if reading ever fails.
     """
 
-    def __init__(self, log: logging.Logger) -> None:
+    def __init__(
+        self, log: logging.Logger, client_of: Callable[[str], str | None] | None = None
+    ) -> None:
         self._log = log
-        self._links = LinkRegistry()
+        self._links = LinkRegistry(client_of)
         self._listener: zenoh.LinkEventsListener[None] | None = None
         self._parser = AclLogParser()
         self._audit = DenialAudit(self._links.identity)
@@ -704,6 +800,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--config", metavar="FILE", help="run configuration (TOML); its [zenoh] section is used"
     )
     add_endpoint_args(parser.add_argument_group("zenoh"))
+    parser.add_argument(
+        "--direct-tls",
+        action="store_true",
+        help="serve tls/ endpoints with Zenoh's own TLS listener, not tp-router's TLS front "
+        "(for comparison: each failed or timed-out handshake then stalls every new session "
+        "for 100 ms, docs/security.md)",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     # A router is always in router mode, and routes every namespace and robot.
     parser.set_defaults(mode="router", namespace=None, robot_id=None)
@@ -712,7 +815,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = StopFlag()
     stop.install()
     try:
-        serve(load_run_config(args).zenoh, stop)
+        serve(load_run_config(args).zenoh, stop, direct_tls=args.direct_tls)
     except (ConfigError, SessionError) as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return EXIT_USAGE

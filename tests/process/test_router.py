@@ -80,13 +80,13 @@ def stop_ok(p: subprocess.Popen[str], sig: int = signal.SIGINT) -> tuple[str, st
 
 
 @contextlib.contextmanager
-def tls_router_at(config: Path) -> Iterator[tuple[str, subprocess.Popen[str]]]:
+def tls_router_at(config: Path, *flags: str) -> Iterator[tuple[str, subprocess.Popen[str]]]:
     """``tp-router`` with mutual TLS (and the ACL) of the json5 ``config`` on a
-    free loopback port, listening: its endpoint and process (killed at the end
-    if still running)."""
+    free loopback port, listening, with more ``flags``: its endpoint and process
+    (killed at the end if still running)."""
     port = free_port()
     ep = f"tls/127.0.0.1:{port}"
-    router = start("tp_common.router", "--zenoh-config", str(config), "--listen", ep)
+    router = start("tp_common.router", "--zenoh-config", str(config), "--listen", ep, *flags)
     try:
         wait_listening("127.0.0.1", port, router)
         yield ep, router
@@ -202,7 +202,9 @@ def test_router_bad_endpoint_is_one_clear_line() -> None:
         (
             '{ transport: { link: { tls: { root_ca_certificate: "/nonexistent/ca.pem" } } }, '
             'listen: { endpoints: ["tls/127.0.0.1:0"] } }',
-            "cannot open the Zenoh session",
+            # tp-router's TLS front reads the TLS settings before Zenoh does.
+            "cannot listen on tls/127.0.0.1:0: root_ca_certificate /nonexistent/ca.pem: "
+            "No such file or directory",
         ),
     ],
 )
