@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -131,6 +132,7 @@ class _TruthArrays:
     and sorts by stamp only when the new rows do not follow the old ones."""
 
     def __init__(self) -> None:
+        self._lock = threading.Lock()  # the snapshots' thread and the loop's
         self._n = 0
         self._numbers: dict[str, int] = {}
         empty = np.zeros(0, dtype=np.int64)
@@ -138,6 +140,10 @@ class _TruthArrays:
 
     def update(self, rows: list[tuple[int, float, float, float, int, str, int]]) -> TruthRecord:
         """The record of ``rows`` (which only ever grows), in stamp order."""
+        with self._lock:
+            return self._update(rows)
+
+    def _update(self, rows: list[tuple[int, float, float, float, int, str, int]]) -> TruthRecord:
         new = rows[self._n :]
         if not new:
             return self._record
@@ -708,9 +714,9 @@ class OperatorLoop:
     def _follow(self, session: int, z: np.ndarray, lag: int) -> None:
         """Start the estimators again at ``z`` (3,), the first pose of
         ``session``, a newer session of the robot than they followed, taken
-        ``lag`` ticks ago: there then, and moved on since by the commands
-        applied in those ticks (a robot restarted while it moves, as the
-        estimators' start believes it sat at its first pose before)."""
+        ``lag`` ticks ago: there then (as at the run's start, they take it that
+        the robot sat there before), and moved on since by the commands applied
+        in those ticks (a robot may be restarted while it moves)."""
         fresh = make_estimators(
             self.cfg.estimator, z, self.dt_s, self._delay_cdf, self.track_names,
             jitter_s=LOOP_JITTER_S,
