@@ -297,8 +297,9 @@ class _Station:
         #: The commands' period: the loop's own.
         self.timing = RateLoop(command_rate_hz)
         self.wakes = 0
-        #: How long each metrics.json snapshot took (s).
+        #: How long each metrics.json snapshot took (s), and those not written.
         self.snapshot_s: list[float] = []
+        self.snapshots_failed = 0
         self.longest_wake_gap_s = 0.0
         self._last_wake_ns = 0
 
@@ -479,7 +480,11 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str | WebViewer = "none") -
         gc.freeze()
         station.timing.restart()  # the set-up above is not a command period
         loop.start(time.time_ns())
-        _run(loop, station, stop, op.fuse_interval_s)
+        snapshots = _Snapshots(loop, station)
+        try:
+            _run(loop, station, stop, op.fuse_interval_s)
+        finally:
+            snapshots.stop()
         gc.unfreeze()
         station.send(loop.halt(time.time_ns()))
         for sub in subs:
@@ -557,21 +562,14 @@ def _first_pose(inbox: Inbox, stop: StopFlag, key: str, wait_s: float) -> Arriva
 def _run(loop: OperatorLoop, station: _Station, stop: StopFlag, fuse_interval_s: float) -> None:
     """Wake ``loop`` until it is finished or ``stop`` is set: at the next tick that
     sends or draws something, and when poses arrive (at most once a
-    ``fuse_interval_s``, so that a burst of poses is fused in one batch). Every
-    :data:`SNAPSHOT_PERIOD_S`, right after a command went out (the most time
-    until the next is due), ``metrics.json`` is written as a snapshot."""
+    ``fuse_interval_s``, so that a burst of poses is fused in one batch)."""
     wake = station.inbox.wake
     interval_ns = round(fuse_interval_s * 1e9)
-    next_snapshot_ns = time.time_ns() + round(SNAPSHOT_PERIOD_S * 1e9)
     while not stop.is_set():
         woke_ns = time.time_ns()
         wake.clear()  # what arrives from here on is drained now or wakes the next
-        out = station.advance(loop, woke_ns)
-        if out.finished:
+        if station.advance(loop, woke_ns).finished:
             break
-        if out.commands and woke_ns >= next_snapshot_ns:
-            next_snapshot_ns = woke_ns + round(SNAPSHOT_PERIOD_S * 1e9)
-            _snapshot(loop, station)
         due_ns = loop.next_due_ns()
         while (remaining := (due_ns - time.time_ns()) * 1e-9) > 0:
             if wake.wait(remaining):
@@ -581,16 +579,45 @@ def _run(loop: OperatorLoop, station: _Station, stop: StopFlag, fuse_interval_s:
                 break
 
 
-def _snapshot(loop: OperatorLoop, station: _Station) -> None:
-    """``metrics.json`` as the run stands now, marked ``"ended": "running"`` (the
-    run guard marks it ``crashed`` if the operator dies before its end)."""
-    t0 = time.perf_counter()
-    summary = _summary(loop, station, evaluate(loop, trajectory=False), "running")
-    try:
-        jsonio.write_atomic(station.run_dir / METRICS_NAME, summary)
-    except OSError as exc:
-        log.warning("metrics.json: snapshot not written (%s)", exc)
-    station.snapshot_s.append(time.perf_counter() - t0)
+class _Snapshots:
+    """``metrics.json`` as the run stands, every :data:`SNAPSHOT_PERIOD_S`, marked
+    ``"ended": "running"`` (the run guard marks it ``crashed`` if the operator
+    dies before its end).
+
+    On a thread of its own, not the loop's: the figures take tens of ms late in
+    a long run (vectorised; numpy lets the loop's thread run meanwhile), which
+    would be a late command on the loop's. It reads the loop's growing records
+    as the loop writes them: a snapshot is of a moment within its own making,
+    and one that meets the loop mid-change is skipped and counted, never
+    allowed to reach the loop."""
+
+    def __init__(self, loop: OperatorLoop, station: _Station) -> None:
+        self._loop, self._station = loop, station
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="snapshots", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(SNAPSHOT_PERIOD_S):
+            self.write()
+
+    def write(self) -> None:
+        """Write one snapshot now."""
+        loop, station = self._loop, self._station
+        t0 = time.perf_counter()
+        try:
+            summary = _summary(loop, station, evaluate(loop, trajectory=False), "running")
+            jsonio.write_atomic(station.run_dir / METRICS_NAME, summary)
+        except Exception as exc:  # a race with the loop, a full disk: the next one
+            station.snapshots_failed += 1
+            log.debug("metrics.json: snapshot not written (%s: %s)", type(exc).__name__, exc)
+            return
+        station.snapshot_s.append(time.perf_counter() - t0)
+
+    def stop(self) -> None:
+        """No more snapshots (the final metrics.json follows)."""
+        self._stop.set()
+        self._thread.join()
 
 
 def _finish(loop: OperatorLoop, station: _Station, ended: str) -> RunResult:
@@ -669,5 +696,6 @@ def _summary(
         summary["snapshots"] = {
             "n": len(station.snapshot_s),
             "longest_ms": max(station.snapshot_s) * 1e3,
+            "skipped": station.snapshots_failed,
         }
     return summary
