@@ -177,7 +177,8 @@ class Display:
             rr.spawn(connect=False)
             sinks.append(rr.GrpcSink())
         elif web is not None:
-            sinks.append(rr.GrpcServerSink(web.host, web.grpc_port))
+            cors = None if web.loopback else [web.origin]
+            sinks.append(rr.GrpcServerSink(web.host, web.grpc_port, cors_allow_origin=cors))
         elif isinstance(viewer, str) and viewer not in ("none", "web"):
             sinks.append(rr.GrpcSink(viewer))
         self._rec.set_sinks(*sinks, default_blueprint=blueprint())

@@ -99,6 +99,13 @@ class WebViewer:
         return f"http://{self.shown_host}:{self.web_port}/?url={self.grpc_url}"
 
     @property
+    def origin(self) -> str:
+        """The page's origin, which the gRPC server lets read the run (CORS; it lets
+        in localhost's by itself): any host's at the page's port for a wildcard."""
+        host = "*" if _wildcard(self.host) else self.shown_host
+        return f"http://{host}:{self.web_port}"
+
+    @property
     def loopback(self) -> bool:
         """Whether only this host can reach the viewer."""
         return ipaddress.ip_address(self.host).is_loopback

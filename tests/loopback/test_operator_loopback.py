@@ -99,3 +99,42 @@ def test_a_viewer_port_taken_after_the_check_costs_the_viewer_not_the_run(
     lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("web viewer:")]
     assert len(lines) == 1 and "the run goes on without it" in lines[0], lines
     assert "/world/robots/asekf" in _entities(tmp_path / "op.rrd")
+
+
+def _this_hosts_address() -> str | None:
+    """An address of this host that is not loopback, if it has one."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect(("192.0.2.1", 9))  # no packet is sent: only the route is looked up
+        except OSError:
+            return None
+        addr = str(s.getsockname()[0])
+    return None if addr.startswith("127.") or addr == "0.0.0.0" else addr
+
+
+def test_a_viewer_told_to_listen_elsewhere_listens_there_and_its_page_may_read(
+    tmp_path: Path,
+) -> None:
+    """``--viewer-bind ADDRESS``: both servers on that address only, and the gRPC
+    server lets the page, served from there, read the run (CORS: by itself it lets
+    in only localhost's pages)."""
+    addr = _this_hosts_address()
+    if addr is None:
+        pytest.skip("this host has no address but loopback")
+    cfg = load_config(None)
+    viewer = WebViewer(addr, free_port(addr), free_port(addr))
+    display = Display(tmp_path / "op.rrd", cfg.robot, cfg.remote.room, viewer)
+    try:
+        assert display.viewer_url.startswith(f"http://{addr}:{viewer.web_port}/?url=")
+        assert listening(viewer.web_port) == {addr} and listening(viewer.grpc_port) == {addr}
+        preflight = urllib.request.Request(
+            f"http://{addr}:{viewer.grpc_port}/rerun.sdk_comms.v1alpha1.MessageProxyService/"
+            "ReadMessages",
+            method="OPTIONS",
+            headers={"Origin": viewer.origin, "Access-Control-Request-Method": "POST",
+                     "Access-Control-Request-Headers": "content-type,x-grpc-web"},
+        )  # fmt: skip
+        with urllib.request.urlopen(preflight, timeout=10) as r:
+            assert r.headers.get("Access-Control-Allow-Origin") == viewer.origin
+    finally:
+        display.close(0.0)

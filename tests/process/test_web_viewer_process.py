@@ -17,20 +17,24 @@ from pathlib import Path
 
 import pytest
 from conftest import start, write_config
-from test_operator_loopback import listening
+from test_operator_loopback import _this_hosts_address, listening
 
 from tp_common.session import free_port
 
 
-def _config(tmp_path: Path, endpoint: str, extra: str = "") -> Path:
+def _config(
+    tmp_path: Path, endpoint: str, extra: str = "", wait_s: float = 30.0, alone: bool = False
+) -> Path:
+    """A run's config; ``alone``: nothing listens at ``endpoint``, do not wait for it."""
     return write_config(
         tmp_path / "run.toml",
         f"""
 [zenoh]
 endpoint = "{endpoint}"
+connect_timeout_s = {0 if alone else 60}
 [operator]
 out_dir = "{tmp_path / "runs"}"
-wait_for_robot_s = 30.0
+wait_for_robot_s = {wait_s}
 [operator.raster]
 legs = 40
 {extra}
@@ -102,8 +106,8 @@ def test_the_default_viewer_port_taken_is_one_line_and_exit_2_with_nothing_left(
         (("--viewer", "web", "--viewer-web-port", "0", "--viewer-grpc-port", "HELD"),
          "config error: --viewer-grpc-port = HELD: the web viewer cannot listen on "
          "127.0.0.1:HELD (Address already in use)"),
-        (("--viewer", "web", "--viewer-bind", "192.0.2.1"),
-         "config error: --viewer-web-port = 9090: the web viewer cannot listen on 192.0.2.1:"),
+        (("--viewer", "web", "--viewer-bind", "203.0.113.7"),
+         "config error: --viewer-web-port = 9090: the web viewer cannot listen on 203.0.113.7:"),
         (("--viewer", "web", "--ui", "web", "--viewer-web-port", "CONSOLE"),
          "config error: --viewer-web-port = CONSOLE: is the console's port"),
     ],
@@ -172,3 +176,15 @@ def test_the_web_viewer_listens_on_loopback_and_dies_with_the_operator(
     while listening(web) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not listening(web), "the page's process outlived the operator"
+
+
+def test_a_viewer_told_to_listen_off_loopback_warns_once(tmp_path: Path) -> None:
+    addr = _this_hosts_address()
+    if addr is None:
+        pytest.skip("this host has no address but loopback")
+    cfg = _config(tmp_path, f"tcp/127.0.0.1:{free_port()}", wait_s=1.0, alone=True)
+    r = _operator(cfg, "--viewer", "web", "--viewer-bind", addr, "--viewer-web-port", "0",
+                  "--viewer-grpc-port", "0")  # fmt: skip
+    lines = [ln for ln in _errors(r) if "not on loopback" in ln]
+    assert len(lines) == 1 and f"web viewer: listening on {addr} (ports " in lines[0], r.stderr
+    assert "it has no token, whoever reaches it sees the run" in lines[0]
