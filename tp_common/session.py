@@ -41,6 +41,7 @@ import resource
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -48,7 +49,6 @@ from pathlib import Path
 import zenoh
 
 from tp_common.config import ZenohConfig
-from tp_common.ratelimit import LogThrottle
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +64,7 @@ HELPER_ROLE = "helper"
 #: so a router that comes up is joined within a second.
 RETRY_FIRST_S = 0.25
 RETRY_MAX_S = 1.0
-#: At most one "retrying" line per endpoint list in this interval (s).
+#: At most one "retrying" line in this interval (s).
 RETRY_LOG_INTERVAL_S = 5.0
 #: The shipped Zenoh config (in ``config/zenoh/``) a process of each mode starts
 #: from when no ``--zenoh-config`` is given.
@@ -259,21 +259,33 @@ def open_session(zcfg: ZenohConfig, role: str) -> zenoh.Session:
 
 
 class _Wait:
-    """The pauses between attempts to reach ``connect``, for up to ``timeout_s`` (s)."""
+    """The pauses between attempts to reach ``connect``, for up to ``timeout_s`` (s).
+
+    ``clock`` gives monotonic seconds; ``sleep(s)`` waits ``s`` seconds and says
+    whether the process was asked to stop meanwhile.
+    """
 
     #: How often a peer looks whether Zenoh has joined it to someone (s).
     POLL_S = 0.05
 
-    def __init__(self, connect: tuple[str, ...], timeout_s: float, role: str) -> None:
+    def __init__(
+        self,
+        connect: tuple[str, ...],
+        timeout_s: float,
+        role: str,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], bool] = _stopping.wait,
+    ) -> None:
         self._connect = connect
         self._where = ", ".join(connect)
         self._timeout_s = timeout_s
-        self._deadline = time.monotonic() + timeout_s
+        self._clock, self._wait = clock, sleep
+        self._deadline = clock() + timeout_s
         self._backoff_s = RETRY_FIRST_S
         self._attempts = 0
         # A helper's parent waits for the same endpoints, and says so for both.
         self._level = logging.DEBUG if role == HELPER_ROLE else logging.INFO
-        self._throttle = LogThrottle(log, RETRY_LOG_INTERVAL_S)
+        self._next_log_s = 0.0
 
     def pause(self) -> None:
         """After a failed attempt: log it, wait the next back-off.
@@ -292,32 +304,33 @@ class _Wait:
         ------
         SessionTimeoutError, SessionStoppedError
         """
-        next_attempt = time.monotonic()
+        next_attempt = self._clock()
         while not (session.info.peers_zid() or session.info.routers_zid()):
-            if time.monotonic() >= next_attempt:
-                next_attempt = time.monotonic() + self._attempt()
+            if self._clock() >= next_attempt:
+                next_attempt = self._clock() + self._attempt()
             self._sleep(self.POLL_S)
 
     def _attempt(self) -> float:
         """Count and log an attempt; the back-off before the next one (s)."""
         self._attempts += 1
-        now = time.monotonic()
-        left = self._deadline - now
-        more = "" if math.isinf(left) else f" for up to {max(0.0, left):.0f} s more"
-        self._throttle.log(
-            self._level, self._where, now,
-            "no router/channel at %s yet, retrying%s (attempt %d)",
-            self._where, more, self._attempts,
-        )  # fmt: skip
+        now = self._clock()
+        if now >= self._next_log_s:  # the attempt number says how many were not logged
+            self._next_log_s = now + RETRY_LOG_INTERVAL_S
+            left = self._deadline - now
+            more = "" if math.isinf(left) else f" for up to {max(0.0, left):.0f} s more"
+            log.log(
+                self._level, "no router/channel at %s yet, retrying%s (attempt %d)",
+                self._where, more, self._attempts,
+            )  # fmt: skip
         backoff = self._backoff_s
         self._backoff_s = min(RETRY_MAX_S, 2.0 * backoff)
         return backoff
 
     def _sleep(self, pause_s: float) -> None:
-        remaining = self._deadline - time.monotonic()
+        remaining = self._deadline - self._clock()
         if remaining <= 0:
             raise SessionTimeoutError(self._gave_up())
-        if _stopping.wait(min(pause_s, remaining)):
+        if self._wait(min(pause_s, remaining)):
             raise SessionStoppedError(
                 f"stopped while waiting for a router/channel at {self._where}"
             )
