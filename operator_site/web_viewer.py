@@ -25,8 +25,8 @@ Decisions made here:
   ``exec`` into ``rerun``). This module, run as the child, puts it below the
   control loop first (nice :data:`PAGE_NICE`, not held to a pinned operator's
   CPU) and then becomes ``rerun``. Not SCHED_IDLE, as the renderer: on a busy
-  machine that starved the page's server for good, and it only wakes when a
-  browser asks.
+  machine (load 20 on two cores) the page's server then never got to listen,
+  and it costs nothing while no browser asks.
 """
 
 from __future__ import annotations
