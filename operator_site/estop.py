@@ -27,6 +27,7 @@ import zenoh
 
 from tp_common.cli import StopFlag, run_main
 from tp_common.config import RunConfig
+from tp_common.ratelimit import LogThrottle
 from tp_common.session import open_session
 from tp_common.wire import (
     OPERATOR,
@@ -64,6 +65,7 @@ class EStopSender:
         self.sender = sender
         self._seq = 0
         self._lock = threading.Lock()
+        self._log = LogThrottle(log)
 
     def send(self, engage: bool) -> None:
         """Publish an ENGAGE (``True``) or a CLEAR, stamped now."""
@@ -71,7 +73,11 @@ class EStopSender:
             msg = EStop(self._seq, time.time_ns(), engage, self.sender)
             self._seq += 1
             self._pub.put(encode_estop(msg))
-        log.info("e-stop %s sent (seq %d)", "ENGAGE" if engage else "CLEAR", msg.seq)
+        # Throttled: a page that floods the console's e-stop must not flood the log.
+        kind = "ENGAGE" if engage else "CLEAR"
+        self._log.log(
+            logging.INFO, kind, time.monotonic(), "e-stop %s sent (seq %d)", kind, msg.seq
+        )
 
 
 class _Latched:

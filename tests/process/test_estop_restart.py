@@ -69,9 +69,7 @@ class Robot:
 
     def stats_after(self, stamp_ns: int, timeout_s: float = 10.0) -> dict[str, object]:
         """The first stats stamped after ``stamp_ns`` (they go out once a second)."""
-        wait_until(
-            lambda: int(self.stats.get("stamp_ns", -1)) > stamp_ns, timeout_s, "robot stats"
-        )
+        wait_until(lambda: int(self.stats.get("stamp_ns", -1)) > stamp_ns, timeout_s, "robot stats")
         return dict(self.stats)
 
     def wait_truth(self, timeout_s: float = 60.0) -> None:

@@ -219,7 +219,13 @@ def test_a_killed_operator_still_gets_a_finished_file(
     while Path(f"/proc/{writer}").exists() and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not Path(f"/proc/{writer}").exists(), "the writer outlived its operator"
-    assert not (path.parent / "metrics.json").exists()  # the operator really died mid-run
+    # The operator really died mid-run: no final figures (a snapshot at most, which
+    # the run guard marks as a crashed run's).
+    metrics = path.parent / "metrics.json"
+    assert not metrics.exists() or json.loads(metrics.read_text())["ended"] in (
+        "running",
+        "crashed",
+    )
     res = read_messages(path)
     assert res.complete, res.truncated_reason
     topics = {t for t, _, _ in res.messages}

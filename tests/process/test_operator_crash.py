@@ -114,9 +114,7 @@ def test_a_run_that_ends_says_completed_and_one_stopped_says_interrupted(
     long_cfg = _config(tmp_path, endpoint, legs=40)
     operator = start("operator_site", "--config", str(long_cfg))
     procs.append(operator)
-    wait_until(
-        lambda: len(list((tmp_path / "runs").iterdir())) == 2, 60, "the second run's folder"
-    )
+    wait_until(lambda: len(list((tmp_path / "runs").iterdir())) == 2, 60, "the second run's folder")
     second = next(d for d in (tmp_path / "runs").iterdir() if d != first)
     wait_until(lambda: (second / "metrics.json").exists(), 60, "the first snapshot")
     operator.send_signal(signal.SIGINT)
