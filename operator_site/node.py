@@ -681,6 +681,8 @@ def _summary(
             "feedback_losses": link.feedback_losses,
             "robot_losses": link.robot_losses,
             "robot_restarts": loop.restarts,
+            # Poses of an older session of the robot, late behind its restart: not fused.
+            "stale_session_poses": loop.stale_session_poses,
         },
         "received": dict(station.inbox.received),
         "dropped_messages": station.bad.summary(),
