@@ -524,6 +524,12 @@ class _Relay:
                     self.close()
                     return
                 dst.outgoing = dst.outgoing[n:]
+                if not dst.outgoing and not src.eof and not src_sock.pending():
+                    # Nothing decrypted is left: wait for the socket rather than
+                    # read it empty (a system call and an exception per message).
+                    # The loop's polling is level-triggered: unread bytes wake it.
+                    src.wait_read(again)
+                    return
                 continue
             if src.eof:
                 self.close()  # everything it sent is written
