@@ -16,7 +16,6 @@ import json
 import socket
 import ssl
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -25,6 +24,9 @@ from pathlib import Path
 import pytest
 import zenoh
 from test_router import stop_ok, tls_router_at
+from test_security import certs
+
+__all__ = ["certs"]  # the module's fixture, from test_security
 
 #: The issue's bound for a new session while (or after) the sockets are held (s).
 JOIN_BOUND_S = 2.0
@@ -33,20 +35,6 @@ FLOOD = 300
 #: The new session is the robot (``remote`` may put ``remote/out/**``) and the
 #: echo the channel (which alone may put ``remote/in/**``), as the ACL has it.
 PING, PONG = "flood/robot1/remote/out/ping", "flood/robot1/remote/in/pong"
-
-
-@pytest.fixture(scope="module")
-def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A development CA and the run's identities, from the real ``tp-certs``."""
-    outdir = tmp_path_factory.mktemp("certs")
-    out = subprocess.run(
-        [sys.executable, "-m", "tp_common.certs", str(outdir)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert out.returncode == 0, out.stderr
-    return outdir
 
 
 def _session(ep: str, config: Path) -> zenoh.Session:
