@@ -196,11 +196,12 @@ def serve(
             c = front.counts
             log.info(
                 "TLS front: %d connections forwarded; handshakes %d failed, %d timed out, "
-                "%d dropped as the oldest pending",
+                "%d dropped as the oldest pending, %d refused over the rate",
                 c.forwarded,
                 c.failed,
                 c.timed_out,
                 c.dropped,
+                c.limited,
             )
         if tap is not None:
             tap.stop()

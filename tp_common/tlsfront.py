@@ -39,6 +39,16 @@ Decisions made here:
   finishes its handshake in milliseconds, so the oldest is an idle socket. A
   flood then costs a client only if the flooder opens that many connections
   within the client's own handshake.
+* **Handshakes begun per source address**: at most
+  :attr:`FrontLimits.handshakes_per_s_per_address` a second (bursts of
+  :attr:`FrontLimits.handshake_burst_per_address`), and
+  :attr:`FrontLimits.handshakes_per_s` in all; a connection over the limit is
+  closed before any TLS work. A full handshake costs the front's thread about
+  a millisecond, and that thread also relays every member's messages: the
+  limit keeps a flood of handshakes from starving the sessions already in. It
+  is charged when a connection's first bytes arrive, not when it connects, so
+  idle sockets (which cost no work) use none of it and never crowd out a
+  client behind the same address.
 * **Handshake timeout** :attr:`FrontLimits.handshake_timeout_s` (5 s), or an
   endpoint's ``#tls_handshake_timeout_ms``: a TLS 1.3 handshake takes two round
   trips, so 5 s is ample even over a slow radio, and it bounds how long an idle
@@ -80,6 +90,7 @@ from cryptography.x509.oid import NameOID
 
 from tp_common import certs
 from tp_common.bounded import LruDict
+from tp_common.ratelimit import KeyedBuckets
 
 #: Where Zenoh's internal TLS listener binds (loopback only).
 INTERNAL_HOST = "127.0.0.1"
@@ -111,8 +122,10 @@ ENDPOINT_OPTIONS = frozenset(
 )
 #: Zenoh's defaults for those it has (zenoh-link-tls): mTLS off, no close on expiry.
 _ZENOH_DEFAULTS = {"enable_mtls": "false", "close_link_on_expiration": "false"}
-#: How often the front warns that it dropped pending handshakes (s), at most.
+#: How often the front warns that it dropped or refused handshakes (s), at most.
 WARN_PERIOD_S = 10.0
+#: Why a handshake failed when its address, or everyone, began too many.
+RATE_LIMITED = "rate limited"
 
 
 class FrontError(RuntimeError):
@@ -128,11 +141,17 @@ class FrontLimits:
     handshake_timeout_s : longest a TLS handshake may take (s).
     max_pending : handshakes in progress at once, all clients together.
     max_pending_per_address : handshakes in progress at once from one address.
+    handshakes_per_s_per_address, handshake_burst_per_address : handshakes begun
+        from one address (a second, at once).
+    handshakes_per_s : handshakes begun a second, all addresses together.
     """
 
     handshake_timeout_s: float = 5.0
     max_pending: int = 4096
     max_pending_per_address: int = 64
+    handshakes_per_s_per_address: float = 20.0
+    handshake_burst_per_address: float = 40.0
+    handshakes_per_s: float = 200.0
 
 
 @dataclass(frozen=True)
@@ -353,6 +372,8 @@ class FrontCounts:
     timed_out: int = 0
     #: Pending handshakes dropped as the oldest over a limit.
     dropped: int = 0
+    #: Handshakes refused, before any TLS work, over the rate of handshakes.
+    limited: int = 0
     #: Handshakes that completed but could not be forwarded (Zenoh's listener).
     upstream_failed: int = 0
     closed_on_expiry: int = 0
@@ -438,16 +459,32 @@ class _Handshake:
         timeout_s: float,
         on_done: Callable[[_Handshake], None],
         on_fail: Callable[[_Handshake, str], None],
+        admit: Callable[[], bool] | None = None,
     ) -> None:
         self.conn = conn
         self._timeout_s = timeout_s
         self._on_done, self._on_fail = on_done, on_fail
+        self._admit = admit
         self.finished = False
         self._timer: asyncio.TimerHandle | None = None
 
     def start(self) -> None:
-        """Begin; ``on_done`` or ``on_fail`` is called once, maybe from here."""
+        """Begin; ``on_done`` or ``on_fail`` is called once, maybe from here.
+        With ``admit``, nothing is done before the peer's first bytes arrive, and
+        then only if ``admit()`` says so (else the handshake fails, "rate limited")."""
         self._timer = self.conn.loop.call_later(self._timeout_s, self._fail, "timed out")
+        if self._admit is None:
+            self._step()
+        else:
+            self.conn.wait_read(self._first)
+
+    def _first(self) -> None:
+        if self.finished:
+            return
+        assert self._admit is not None
+        if not self._admit():
+            self._fail(RATE_LIMITED)
+            return
         self._step()
 
     def _step(self) -> None:
@@ -638,7 +675,12 @@ class TlsFront:
         self._pending_by_addr: dict[str, dict[_Handshake, None]] = {}
         self._upstreams: set[_Handshake] = set()
         self._relays: set[_Relay] = set()
-        self._dropped_since_warn = 0
+        self._buckets = KeyedBuckets(
+            limits.handshakes_per_s_per_address,
+            limits.handshake_burst_per_address,
+            limits.handshakes_per_s,
+        )
+        self._unwarned = {"dropped": 0, RATE_LIMITED: 0}
         self._last_warn_s = -WARN_PERIOD_S
 
     def internal_endpoint(self, port: int) -> str:
@@ -729,6 +771,7 @@ class TlsFront:
                 listener.tls.handshake_timeout_s,
                 functools.partial(self._handshaken, listener=listener, addr=addr),
                 self._failed,
+                functools.partial(self._may_begin, str(addr[0])),
             )
             self._admit(hs, str(addr[0]))
             hs.start()
@@ -754,22 +797,36 @@ class TlsFront:
                     del self._pending_by_addr[address]
         self.counts.pending = len(self._pending)
 
+    def _may_begin(self, address: str) -> bool:
+        return self._buckets.take(address, time.monotonic())
+
     def _drop(self, hs: _Handshake) -> None:
         self._done(hs)
         hs.cancel()
         self.counts.dropped += 1
-        self._dropped_since_warn += 1
+        self._warn("dropped")
+
+    def _warn(self, what: str) -> None:
+        """Count one refusal of kind ``what``; say how many at most every
+        :data:`WARN_PERIOD_S` (a flood is worth knowing of, not a line each)."""
+        self._unwarned[what] += 1
         now = time.monotonic()
-        if now - self._last_warn_s >= WARN_PERIOD_S:
-            self._log.warning(
-                "TLS front: %d pending handshakes dropped (over %d from one address or %d "
-                "in all; the oldest go first)",
-                self._dropped_since_warn,
-                self.limits.max_pending_per_address,
-                self.limits.max_pending,
-            )
-            self._dropped_since_warn = 0
-            self._last_warn_s = now
+        if now - self._last_warn_s < WARN_PERIOD_S:
+            return
+        lim = self.limits
+        self._log.warning(
+            "TLS front: %d pending handshakes dropped (over %d from one address or %d in "
+            "all; the oldest go first), %d refused (over %g a second from one address or "
+            "%g in all) since the last such line",
+            self._unwarned["dropped"],
+            lim.max_pending_per_address,
+            lim.max_pending,
+            self._unwarned[RATE_LIMITED],
+            lim.handshakes_per_s_per_address,
+            lim.handshakes_per_s,
+        )
+        self._unwarned = dict.fromkeys(self._unwarned, 0)
+        self._last_warn_s = now
 
     def _fail(self, reason: str) -> None:
         self.counts.failed += 1
@@ -779,6 +836,9 @@ class TlsFront:
         self._done(hs)
         if reason == "timed out":
             self.counts.timed_out += 1
+        elif reason == RATE_LIMITED:
+            self.counts.limited += 1
+            self._warn(RATE_LIMITED)
         else:
             self._fail(reason)
 

@@ -173,6 +173,35 @@ def test_the_oldest_pending_handshake_goes_first(make_front: MakeFront, ca_dir: 
             s.close()
 
 
+def test_handshakes_over_the_rate_are_refused_before_any_tls_work(
+    make_front: MakeFront, ca_dir: Path
+) -> None:
+    front, _, port = make_front(
+        FrontLimits(handshakes_per_s_per_address=0.5, handshake_burst_per_address=2)
+    )
+    # Idle sockets begin no handshake: they spend none of the address's rate.
+    idle = [socket.create_connection(("127.0.0.1", port), timeout=10) for _ in range(5)]
+    ctx = _client_ctx(ca_dir, ca_dir / "remote.pem", ca_dir / "remote-key.pem")
+    try:
+        wait_until(lambda: front.counts.accepted == 5, 5, "the idle sockets accepted")
+        for _ in range(2):
+            with _connect(port, ctx) as tls:
+                assert _echo(tls, b"ping") == b"ping"
+        # The third within the burst's refill is closed at its first bytes.
+        with socket.create_connection(("127.0.0.1", port), timeout=10) as raw:
+            try:
+                with ctx.wrap_socket(raw, server_hostname="localhost") as tls:
+                    refused = tls.recv(1) == b""
+            except (ssl.SSLError, ConnectionError):
+                refused = True
+        assert refused
+        wait_until(lambda: front.counts.limited == 1, 5, "the refusal counted")
+        assert front.counts.forwarded == 2 and front.counts.failed == 0
+    finally:
+        for s in idle:
+            s.close()
+
+
 def test_an_idle_socket_is_closed_at_the_handshake_timeout(make_front: MakeFront) -> None:
     front, _, port = make_front(FrontLimits(handshake_timeout_s=0.3))
     with socket.create_connection(("127.0.0.1", port), timeout=10) as idle:
