@@ -2,10 +2,9 @@
 (docs/deploy.md, "Transport limits"): idle sockets do not lock a robot out, and
 the robot rejoins a router that restarts.
 
-Only the plain-TCP router is flooded here. Over TLS, idle sockets are harmless
-while held; what locks sessions out is each abandoned handshake stalling Zenoh's
-TLS accept loop by 100 ms once the sockets close or time out, which no setting
-changes: that is measured by ``benchmarks/idle_sockets.py``, not asserted.
+Only the plain-TCP router is flooded here. The TLS router's handshakes are
+done by its TLS front, flooded in ``test_router_flood.py`` (and measured by
+``benchmarks/idle_sockets.py``).
 """
 
 from __future__ import annotations
