@@ -1219,24 +1219,39 @@ def _build_run(raw: dict[str, Any]) -> RunConfig:
 
 def _check_run(cfg: RunConfig) -> None:
     """The checks across sections: values each section allows that are still too
-    much together (what they would cost to plan or to allocate)."""
+    much together (what they would cost to plan)."""
     raster = cfg.operator.raster
     drive_s = raster.drive_time_s(cfg.robot)
     if not drive_s <= MAX_PLANNED_PATH_S:
         raise ConfigError("operator.raster.legs", raster.legs,
                           f"the scan would take {drive_s:.3g} s to drive at its speeds, more "
                           f"than {MAX_PLANNED_PATH_S:g} s")  # fmt: skip
-    if cfg.estimator.horizon_steps == 0:
-        # The operator's estimators tick at its rate, the offline lab's at the robot's.
-        rate_hz = max(cfg.operator.rate_hz, cfg.remote.rate_hz)
-        try:
-            horizon_from_cdf(cfg.channel.downlink.delay.build().cdf, rate_hz, HORIZON_QUANTILE,
-                             MAX_HORIZON_STEPS)  # fmt: skip
-        except ValueError:
-            why = (f"the horizon derived from [channel.downlink.delay] would be beyond "
-                   f"{MAX_HORIZON_STEPS} ticks: give horizon_steps (1 to {MAX_HORIZON_STEPS}; "
-                   "later poses are dropped)")  # fmt: skip
-            raise ConfigError("estimator.horizon_steps", 0, why) from None
+
+
+def check_horizon(cfg: RunConfig) -> None:
+    """Check that the estimators' horizon can be derived from the downlink delay
+    (``horizon_steps = 0``) within :data:`MAX_HORIZON_STEPS`, at the operator's
+    rate and at the robot's (the offline lab's estimators tick at it).
+
+    Not a check of the loader: the channel may be told a longer delay while it
+    runs (the operator's horizon is set at its start).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``estimator.horizon_steps``.
+    """
+    if cfg.estimator.horizon_steps != 0:
+        return
+    rate_hz = max(cfg.operator.rate_hz, cfg.remote.rate_hz)
+    try:
+        horizon_from_cdf(cfg.channel.downlink.delay.build().cdf, rate_hz, HORIZON_QUANTILE,
+                         MAX_HORIZON_STEPS)  # fmt: skip
+    except ValueError:
+        why = (f"the horizon derived from [channel.downlink.delay] would be beyond "
+               f"{MAX_HORIZON_STEPS} ticks: give horizon_steps (1 to {MAX_HORIZON_STEPS}; "
+               "later poses are dropped)")  # fmt: skip
+        raise ConfigError("estimator.horizon_steps", 0, why) from None
 
 
 def with_zenoh_overrides(cfg: RunConfig, over: dict[str, Any]) -> RunConfig:
@@ -1287,11 +1302,12 @@ def load_config(path: str | Path | None = None) -> RunConfig:
     return parse_config(user, base_dir=Path(path).resolve().parent if path is not None else None)
 
 
-def check_operator_files(cfg: RunConfig) -> None:
-    """Check the files only the operator uses, before anything starts (tp-operator
-    and tp-launch call it; the robot and the channel, perhaps on other hosts, need
-    neither): that a run folder can be made in ``[operator] out_dir``, and the
-    waypoints file when the source drives by it.
+def check_operator_start(cfg: RunConfig) -> None:
+    """Check what only the operator needs, before anything starts (tp-operator and
+    tp-launch call it; the robot and the channel, perhaps on other hosts, need
+    none of it): that a run folder can be made in ``[operator] out_dir``, the
+    waypoints file when the source drives by it, and the estimators' horizon
+    (:func:`check_horizon`).
 
     Raises
     ------
@@ -1307,6 +1323,7 @@ def check_operator_files(cfg: RunConfig) -> None:
         from tp_common.trajectory import read_waypoints  # the path files build on this module
 
         read_waypoints(Path(op.waypoints.file))
+    check_horizon(cfg)
 
 
 __all__ = [
@@ -1332,7 +1349,8 @@ __all__ = [
     "TaskConfig",
     "ZenohConfig",
     "as_table",
-    "check_operator_files",
+    "check_horizon",
+    "check_operator_start",
     "default_config_path",
     "load_config",
     "parse_config",

@@ -22,7 +22,7 @@ from typing import IO
 
 from tp_common import children, cpu
 from tp_common.cli import EXIT_USAGE, add_common_args, common_argv, load_run_config
-from tp_common.config import ConfigError, check_operator_files
+from tp_common.config import ConfigError, check_operator_start
 
 #: Processes in start order: (name, module).
 PROCESSES = (("channel", "channel"), ("remote", "remote_site"), ("operator", "operator_site"))
@@ -152,7 +152,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         cfg = load_run_config(args)  # refuse a bad config before starting anything
-        check_operator_files(cfg)
+        check_operator_start(cfg)
     except ConfigError as exc:
         print(f"tp-launch: {exc}", file=sys.stderr)
         return EXIT_USAGE

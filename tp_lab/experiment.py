@@ -55,6 +55,7 @@ from tp_common.config import (
     ConfigError,
     RunConfig,
     as_table,
+    check_horizon,
     parse_config,
     read_toml,
 )
@@ -224,6 +225,7 @@ def _parse_scenarios(
                 # the scenario over the base (a delay table naming its model
                 # replaces the one below it whole, in both).
                 cfg = parse_config(over, default=base_table)
+                check_horizon(cfg)  # the offline estimators' horizon
             except ConfigError as exc:
                 raise ConfigError(f"scenario.{sname}.{exc.key}", exc.value, exc.reason) from None
             label = label0

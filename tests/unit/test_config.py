@@ -9,7 +9,14 @@ from pathlib import Path
 
 import pytest
 
-from tp_common.config import ConfigError, check_operator_files, load_config, parse_config
+from tp_common.config import (
+    ConfigError,
+    check_horizon,
+    check_operator_start,
+    load_config,
+    parse_config,
+    with_channel_update,
+)
 
 
 def test_user_file_names_only_what_differs(tmp_path: Path) -> None:
@@ -138,9 +145,6 @@ PERSON = {"name": "p", "path_m": [[0.0, 0.0], [1.0, 0.0]], "speed_mps": 0.5, "lo
         ({"estimator": {"horizon_steps": 4_000_000_000}}, "estimator.horizon_steps",
          4_000_000_000),
         ({"estimator": {"horizon_steps": 2001}}, "estimator.horizon_steps", 2001),
-        # A delay this long derives a horizon of a million ticks.
-        ({"channel": {"downlink": {"delay": {"model": "constant", "mean_s": 1000.0}}}},
-         "estimator.horizon_steps", 0),
         # 2**63 - 1 legs were accepted, and planned leg by leg (issue 31).
         ({"operator": {"raster": {"legs": 2**63 - 1}}}, "operator.raster.legs", 2**63 - 1),
         ({"operator": {"raster": {"leg_m": 1e12}}}, "operator.raster.leg_m", 1e12),
@@ -164,6 +168,19 @@ def test_sizes_and_counts_are_bounded(user: dict, key: str, value: object) -> No
     assert "\n" not in str(info.value)
 
 
+def test_a_horizon_derived_beyond_the_bound_is_refused_for_the_operator() -> None:
+    """A delay of 1000 s derives a horizon of half a million ticks (an AS-EKF of
+    them would want terabytes): the operator refuses it before it starts, the
+    channel may still be told it while it runs (the operator's horizon is set)."""
+    long = {"channel": {"downlink": {"delay": {"model": "constant", "mean_s": 1000.0}}}}
+    cfg = parse_config(long)
+    with pytest.raises(ConfigError) as info:
+        check_operator_start(cfg)
+    assert (info.value.key, info.value.value) == ("estimator.horizon_steps", 0)
+    check_horizon(parse_config({**long, "estimator": {"horizon_steps": 600}}))
+    assert with_channel_update(load_config(), long["channel"]).channel.downlink.delay.mean_s == 1000
+
+
 def test_the_bounds_keep_what_the_shipped_runs_use() -> None:
     cfg = parse_config({"estimator": {"horizon_steps": 2000},
                         "operator": {"raster": {"legs": 40}},
@@ -171,8 +188,9 @@ def test_the_bounds_keep_what_the_shipped_runs_use() -> None:
                                             "size_m": [1000.0, 1000.0]}}})  # fmt: skip
     assert cfg.estimator.horizon_steps == 2000
     # A delay of 1 s still derives its horizon (the sweep's longest).
-    parse_config({"channel": {"downlink": {"delay": {"model": "gaussian", "mean_s": 1.0,
-                                                     "std_s": 0.01}}}})  # fmt: skip
+    check_horizon(parse_config({"channel": {"downlink": {"delay": {"model": "gaussian",
+                                                                   "mean_s": 1.0,
+                                                                   "std_s": 0.01}}}}))  # fmt: skip
 
 
 # -- files the configuration names: read bounded, one line when they cannot be ------
@@ -237,14 +255,14 @@ def test_the_operator_files_are_checked_and_nothing_is_made(tmp_path: Path) -> N
     for out_dir in (tmp_path / "afile" / "runs", Path("/proc/tp-no-such/runs")):
         cfg = parse_config({"operator": {"out_dir": str(out_dir)}})
         with pytest.raises(ConfigError) as info:
-            check_operator_files(cfg)
+            check_operator_start(cfg)
         assert (info.value.key, info.value.value) == ("operator.out_dir", str(out_dir))
     fresh = tmp_path / "new" / "runs"
-    check_operator_files(parse_config({"operator": {"out_dir": str(fresh)}}))
+    check_operator_start(parse_config({"operator": {"out_dir": str(fresh)}}))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # nothing made, or left
     missing = tmp_path / "missing.csv"
     cfg = parse_config({"operator": {"source": "waypoints", "out_dir": str(fresh),
                                      "waypoints": {"file": str(missing)}}})  # fmt: skip
     with pytest.raises(ConfigError) as info:
-        check_operator_files(cfg)
+        check_operator_start(cfg)
     assert (info.value.key, info.value.value) == ("operator.waypoints.file", str(missing))

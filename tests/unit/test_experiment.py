@@ -158,3 +158,10 @@ def test_a_bad_experiment_file_is_one_config_error_naming_the_key(raw: dict, key
 def test_a_swept_integer_key_keeps_its_values_integers() -> None:
     exp = ex.parse_experiment({"sweep": {"key": "remote.seed", "values": [1, 2]}})
     assert [sc.cfg.remote.seed for sc in exp.scenarios] == [1, 2]
+
+
+def test_a_scenario_whose_horizon_cannot_be_derived_is_refused() -> None:
+    long = {"channel": {"downlink": {"delay": {"model": "constant", "mean_s": 1000.0}}}}
+    with pytest.raises(ex.ConfigError) as info:
+        ex.parse_experiment({"scenario": [{"name": "far", "config": long}]})
+    assert info.value.key == "scenario.far.estimator.horizon_steps"
