@@ -9,10 +9,10 @@ echo session, joined before the flood, answers):
 
 * **held**: while the N sockets stay open (trials start 0.5 s after they are
   opened, one after the other);
-* **held 10.5 s**: still held, from ``--late`` seconds after they were opened
-  (past the 10 s accept and TLS handshake timeouts, when the router drops
-  them, and each drop costs Zenoh admission time);
 * **after**: right after they are closed, all at once;
+* **held 10.5 s**: N opened again and held, from ``--late`` seconds after they
+  were opened (past the 10 s accept and TLS handshake timeouts, when the router
+  drops them, and each drop costs Zenoh admission time);
 * **failed**: right after N connections that each begin a TLS handshake (a
   real ClientHello) or send bytes that are no TLS, and close, all at once;
 * **reflood**: while N idle sockets are opened again every ``--reflood-period``
@@ -404,20 +404,23 @@ def run(variant: str, limits: str, plan: Plan, tmp: Path) -> dict[str, object]:
         base: float | None = None
         print(f"{variant} router, {limits} limits ({router.endpoint}):", flush=True)
         for n in plan.counts:
-            t0 = time.monotonic()
             flood = Flood(router.port, n)
             time.sleep(0.5)
             rss_mb = _rss_mb(router.proc.pid)
             phases = {"held": [time_to_round_trip(router, deadline) for _ in range(plan.trials)]}
-            if n and plan.late_s > 0:
-                time.sleep(max(0.0, t0 + plan.late_s - time.monotonic()))
-                phases[f"held {plan.late_s:g} s"] = [
-                    time_to_round_trip(router, deadline) for _ in range(plan.trials)
-                ]
             flood.close()
             phases["after"] = [time_to_round_trip(router, deadline) for _ in range(plan.trials)]
             # Each attack starts on a router that admits sessions again.
             recovered = {"after": time_to_round_trip(router, 10 * deadline)}
+            if n and plan.late_s > 0:
+                t0 = time.monotonic()
+                late = Flood(router.port, n)
+                time.sleep(max(0.0, t0 + plan.late_s - time.monotonic()))
+                phases[f"held {plan.late_s:g} s"] = [
+                    time_to_round_trip(router, deadline) for _ in range(plan.trials)
+                ]
+                late.close()
+                recovered["late"] = time_to_round_trip(router, 10 * deadline)
             if n:
                 failed_handshakes(router.port, n, hello)
                 phases["failed"] = [
