@@ -19,6 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+# This folder's estimator.py and channel.py would shadow the packages of those names.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path.pop(0)
 from tp_lab.faults import FaultSoak
 
 

@@ -13,7 +13,7 @@ What must hold (:meth:`SoakReport.failures`):
 
 * **No process ends of its own**, but for the operator finishing its tour (exit 0).
 * **The robot never moves while latched**: from a restarted robot's first pose
-  until its CLEAR is confirmed, its true position moves less than
+  until the soak starts sending its CLEAR, its true position moves less than
   :data:`LATCHED_MOTION_M`.
 * **Every recording verifies**: each run folder's ``operator.rrd`` passes
   ``rerun rrd verify``, its ``run.mcap`` reads, and its ``metrics.json`` says how
@@ -62,6 +62,8 @@ CHANNEL_SILENCE_S = 0.5
 #: The recovery is judged over this window, 5 s after the process is back (s).
 RECOVERY_DELAY_S = 5.0
 RECOVERY_WINDOW_S = 2.0
+#: ...and must begin within this long after those 5 s (s).
+RECOVERY_LATEST_S = 10.0
 #: The steady error leaves out this long after each fault and each run's start (s).
 STEADY_MARGIN_S = 10.0
 #: Memory growth is judged on processes that lived this long (s)...
@@ -125,6 +127,8 @@ class Fault:
     recovery_rmse_mm: float = math.nan
     #: The robot's largest motion while latched (m).
     latched_motion_m: float = math.nan
+    #: Whether the AS-EKF's recovery is judged (False: the soak ended first).
+    judged: bool = True
 
 
 @dataclass
@@ -154,7 +158,7 @@ class SoakReport:
             if f.name == "remote" and math.isnan(f.cleared_s):
                 out.append("a restarted robot's latch was never cleared")
             bound = 2.0 * self.steady_rmse_mm
-            if not f.recovery_rmse_mm <= bound:
+            if f.judged and not f.recovery_rmse_mm <= bound:
                 out.append(
                     f"after the {f.name} restart the AS-EKF's error was "
                     f"{f.recovery_rmse_mm:.2f} mm, over 2x its steady {self.steady_rmse_mm:.2f} mm"
@@ -274,6 +278,7 @@ class FaultSoak:
         self.faults: list[Fault] = []
         self.operator_runs = 0
         self._n = 0
+        self._ended_s = math.inf
 
     # -- processes ----------------------------------------------------------------------
 
@@ -367,6 +372,7 @@ class FaultSoak:
                     self.own_exits.append(f"{name} exited {rc} when stopped")
                 self.ended.append(inst)
             self.live.clear()
+            self._ended_s = time.time()
         finally:
             for inst in self.live.values():
                 inst.popen.kill()
@@ -388,9 +394,11 @@ class FaultSoak:
                 got = monitor.first_truth_after(t, old_sender)
                 if got is not None:
                     fault.back_s = got[0]
+                    # Until the first CLEAR is sent the robot is latched for sure;
+                    # the confirmation comes later (the robot's stats, once a second).
+                    asked_s = time.time()
                     fault.cleared_s = self._clear(deadline)
-                    # The clear lands an uplink later: only what is before it counts.
-                    fault.latched_motion_m = monitor.motion(got[0], fault.cleared_s - 0.5, got[1])
+                    fault.latched_motion_m = monitor.motion(got[0], asked_s, got[1])
                     return
             elif name == "channel":
                 # What was in flight when it died may still arrive just after.
@@ -428,11 +436,18 @@ class FaultSoak:
                 calm &= ~((t >= inst.started_s) & (t <= inst.started_s + STEADY_MARGIN_S))
         steady = float(np.sqrt(np.mean(e[calm] ** 2))) if np.any(calm) else math.nan
         for f in self.faults:
-            if math.isfinite(f.back_s):
-                w0 = f.back_s + RECOVERY_DELAY_S
-                sel = (t >= w0) & (t <= w0 + RECOVERY_WINDOW_S)
-                if np.any(sel):
-                    f.recovery_rmse_mm = float(np.sqrt(np.mean(e[sel] ** 2)))
+            if not math.isfinite(f.back_s):
+                continue
+            # The first estimates from 5 s after it was back on: an operator
+            # between two tours estimates nothing for a second or two.
+            later = t[t >= f.back_s + RECOVERY_DELAY_S]
+            if later.size == 0 or later.min() > f.back_s + RECOVERY_DELAY_S + RECOVERY_LATEST_S:
+                # Judged only if the soak went on long enough to judge it.
+                f.judged = self._ended_s - f.back_s >= RECOVERY_DELAY_S + RECOVERY_LATEST_S
+                continue
+            w0 = later.min()
+            sel = (t >= w0) & (t <= w0 + RECOVERY_WINDOW_S)
+            f.recovery_rmse_mm = float(np.sqrt(np.mean(e[sel] ** 2)))
         return SoakReport(
             self.duration_s, self.faults, self.own_exits, recordings, steady,
             _memory_growth(self.ended), self.operator_runs,
