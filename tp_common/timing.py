@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import heapq
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -22,6 +23,10 @@ class RateLoop:
     keep : how many recent period errors are kept for percentiles.
     resync_periods : how far behind (periods) the loop may catch up before it
         resynchronises (default :data:`RESYNC_PERIODS`).
+    clock : the clock it keeps time by (s; default ``time.monotonic``, the
+        machine's, which a benchmark compares with other processes' stamps).
+    sleep : how it sleeps for a duration (s; default ``time.sleep``). A test
+        passes a fake clock and a sleep that advances it.
     """
 
     #: Behind by more than this many periods: resynchronise.
@@ -30,39 +35,47 @@ class RateLoop:
     LONGEST_KEPT = 16
 
     def __init__(
-        self, rate_hz: float, keep: int = 50000, resync_periods: int | None = None
+        self,
+        rate_hz: float,
+        keep: int = 50000,
+        resync_periods: int | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
+        self._clock = clock
+        self._sleep = sleep
         self.period_s = 1.0 / rate_hz
         self._resync = self.RESYNC_PERIODS if resync_periods is None else resync_periods
         self.iterations = 0
         self.deadline_misses = 0
         self.max_period_s = 0.0
-        #: ``time.monotonic()`` at the end of the longest period (s; the clock is
-        #: the machine's, shared by its processes: a benchmark can tell what else
-        #: happened in that period).
+        #: The clock at the end of the longest period (s; by default
+        #: ``time.monotonic()``, the machine's, shared by its processes: a
+        #: benchmark can tell what else happened in that period).
         self.max_period_end_s = 0.0
-        # The longest periods, a min-heap of (period s, end monotonic s).
+        # The longest periods, a min-heap of (period s, end on the clock s).
         self._longest: list[tuple[float, float]] = []
         self._errors = np.zeros(keep)
-        self._next = time.monotonic() + self.period_s
-        self._last = time.monotonic()
+        self._next = clock() + self.period_s
+        self._last = clock()
 
     def restart(self) -> None:
         """Start the clock now: the next deadline is a period from here, and the
         next :meth:`record` measures its period from here (for a loop that
         starts well after it was made; its set-up is not a period)."""
-        now = time.monotonic()
+        now = self._clock()
         self._next = now + self.period_s
         self._last = now
 
     def lateness_s(self) -> float:
         """How far past its scheduled start the current period is running (s, >= 0)."""
-        return max(0.0, time.monotonic() - (self._next - self.period_s))
+        return max(0.0, self._clock() - (self._next - self.period_s))
 
     def record(self) -> float:
         """Record the period just ended without sleeping (for a caller that paces
-        itself, e.g. on its own absolute deadlines); returns ``time.monotonic()``."""
-        now = time.monotonic()
+        itself, e.g. on its own absolute deadlines); returns the clock's time (s)."""
+        now = self._clock()
         period = now - self._last
         self._last = now
         self._errors[self.iterations % len(self._errors)] = period - self.period_s
@@ -81,15 +94,15 @@ class RateLoop:
 
     def longest_periods(self) -> list[tuple[float, float]]:
         """The :data:`LONGEST_KEPT` longest periods, longest first, each as
-        ``(period s, time.monotonic() at its end)``: a benchmark can tell which
+        ``(period s, the clock at its end)``: a benchmark can tell which
         of them the machine itself stalled."""
         return sorted(self._longest, reverse=True)
 
     def wait(self) -> None:
         """Sleep until the next deadline and record the period just ended."""
-        sleep = self._next - time.monotonic()
+        sleep = self._next - self._clock()
         if sleep > 0:
-            time.sleep(sleep)
+            self._sleep(sleep)
         now = self.record()
         self._next += self.period_s
         if now - self._next > self._resync * self.period_s:
