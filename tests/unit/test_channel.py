@@ -97,6 +97,9 @@ def test_models_that_would_hold_messages_forever_are_refused() -> None:
 
 def test_every_registered_model_is_tested() -> None:
     assert set(DELAY_MODELS) == {m.split("_")[0] for m in MODELS} | {"trace"}
+    # Each name builds its own class, not another model's (a fall-through).
+    for name, model in MODELS.items():
+        assert type(model) is DELAY_MODELS[name.split("_")[0]], name
 
 
 def test_loss_rates() -> None:

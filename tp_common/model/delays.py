@@ -397,4 +397,7 @@ def _make_parametric(
         return GammaDelay(mean_s, std_s)
     if model == "lognormal":
         return LognormalDelay(mean_s, std_s)
-    return ParetoDelay(mean_s, std_s)
+    if model == "pareto":
+        return ParetoDelay(mean_s, std_s)
+    # A registered model with no branch here is a defect, not a Pareto.
+    raise ValueError(f"no parametric build for delay model {model!r}")
