@@ -27,6 +27,10 @@ Decisions made here:
 * Bandwidth: bulk topics (camera frames) are serialised through the direction's
   ``bandwidth_bytes_per_s`` before their delay; commands and poses are not held
   behind them (they model control traffic with its own reserved share).
+* The per-message decisions above (:class:`~channel.link.Impairer`) and the
+  release order (:class:`~channel.scheduler.ReleaseQueue`) are pure and take
+  the time as an argument: the offline lab runs the same code in simulated
+  time (:class:`~channel.link.SimulatedLink`).
 * One release thread (:class:`~channel.scheduler.Scheduler`) serves every
   robot: delays are kept against one clock, and many robots cost batches, not
   threads.
@@ -49,8 +53,6 @@ Decisions made here:
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 import logging
 import queue
@@ -58,12 +60,18 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
 
-from channel.scheduler import ReleaseStats, Scheduler
+from channel.link import (
+    DIRECTIONS,
+    Impairer,
+    LinkStats,
+    link_rngs,
+    priority_of,
+)
+from channel.scheduler import Scheduler
 from tp_common.bounded import LruDict
 from tp_common.cli import StopFlag
 from tp_common.config import (
@@ -74,35 +82,22 @@ from tp_common.config import (
     as_table,
     with_channel_update,
 )
-from tp_common.model.delays import DelayModel
-from tp_common.model.loss import LossModel
 from tp_common.ratelimit import KeyedBuckets, LogThrottle
 from tp_common.session import open_session
 from tp_common.wire import (
-    OPERATOR,
-    REMOTE,
     ChannelStats,
     ConfigCounters,
     Keys,
-    LinkCounters,
     encode_channel_stats,
 )
 
 log = logging.getLogger("tp-channel")
 
-#: Release priority of each topic: commands first, so bulk data never delays them.
-TOPIC_PRIORITY = {"cmd_vel": 0, "estop": 0, "pose": 1, "odom": 1, "camera": 5}
-#: Topics at or above this priority are bulk data, subject to the bandwidth cap.
-BULK_PRIORITY = 5
-#: Priority of topics not listed above.
-DEFAULT_PRIORITY = 3
 #: ``robots`` value that serves every robot of the namespace.
 ANY_ROBOT = "*"
 #: Most robots served with ``*``: traffic of further robot ids is dropped and
 #: counted, so that a flood of made-up ids cannot exhaust the process.
 MAX_ROBOTS = 256
-#: The two directions: name, source site, destination site.
-DIRECTIONS = (("downlink", REMOTE, OPERATOR), ("uplink", OPERATOR, REMOTE))
 #: How often a thread waiting for the GIL asks for it (s); Python's default is 5 ms.
 GIL_SWITCH_INTERVAL_S = 0.5e-3
 #: Largest configuration request read (bytes); larger ones are refused unread.
@@ -113,99 +108,6 @@ CONTROL_QUEUE = 32
 NOOP_CACHE = 64
 #: The requester of a query that does not say who it is.
 ANONYMOUS = "anonymous"
-
-
-@dataclass
-class LinkStats:
-    """Counters of one direction."""
-
-    received: int = 0
-    lost: int = 0
-    duplicated: int = 0
-    release: ReleaseStats = field(default_factory=ReleaseStats)
-
-    def counters(self) -> LinkCounters:
-        """Counters and release-error figures over the whole run (errors in µs)."""
-        p50, p99 = self.release.percentiles_s((50.0, 99.0))
-        return LinkCounters(
-            received=self.received,
-            forwarded=self.release.released,
-            lost=self.lost,
-            duplicated=self.duplicated,
-            late=self.release.late,
-            release_error_p50_us=p50 * 1e6,
-            release_error_p99_us=p99 * 1e6,
-            release_error_max_us=self.release.max_error_s * 1e6,
-        )
-
-    def summary(self) -> dict[str, float | int]:
-        """:meth:`counters` as a map, for the console."""
-        return dataclasses.asdict(self.counters())
-
-
-def link_rngs(seed: int, robot_id: str) -> dict[str, np.random.Generator]:
-    """The generators of a robot's two directions, from the channel's seed and the
-    robot's id only (a stable hash of it, not Python's salted ``hash``)."""
-    robot_key = int.from_bytes(hashlib.sha256(robot_id.encode()).digest()[:8], "little")
-    seeds = np.random.SeedSequence(seed, spawn_key=(robot_key,)).spawn(len(DIRECTIONS))
-    names = [name for name, _, _ in DIRECTIONS]
-    return {name: np.random.default_rng(s) for name, s in zip(names, seeds, strict=True)}
-
-
-class Impairer:
-    """The per-message decisions of one direction: pure, seeded, thread-safe.
-
-    Parameters
-    ----------
-    cfg : the direction's configuration.
-    rng : its generator (from the configured seed).
-    """
-
-    def __init__(self, cfg: LinkConfig, rng: np.random.Generator) -> None:
-        self._rng = rng
-        self.stats = LinkStats()
-        # Models, FIFO and bandwidth state, rng and counters share one lock:
-        # Zenoh may call from several threads, and the queryable swaps models.
-        self._lock = threading.Lock()
-        self._apply(cfg)
-
-    def _apply(self, cfg: LinkConfig) -> None:
-        self.cfg = cfg
-        self._delay: DelayModel = cfg.delay.build()
-        self._loss: LossModel = cfg.loss.build()
-        self._fifo_last: dict[str, float] = {}
-        self._bw_free_s = -np.inf
-
-    def reconfigure(self, cfg: LinkConfig) -> None:
-        """Replace the models; messages already scheduled keep their release times."""
-        with self._lock:
-            self._apply(cfg)
-
-    def admit(self, now_s: float, topic: str, size_bytes: int, priority: int) -> list[float]:
-        """Release times (monotonic s) of the copies of a message received at
-        ``now_s`` on ``topic``: none if lost, two if duplicated."""
-        with self._lock:
-            self.stats.received += 1
-            if self._loss.lost(self._rng):
-                self.stats.lost += 1
-                return []
-            cfg = self.cfg
-            copies = 1
-            if cfg.duplicate_prob > 0.0 and self._rng.random() < cfg.duplicate_prob:
-                copies = 2
-                self.stats.duplicated += 1
-            targets = []
-            for _ in range(copies):
-                start = now_s
-                if cfg.bandwidth_bytes_per_s > 0.0 and priority >= BULK_PRIORITY:
-                    start = max(now_s, self._bw_free_s) + size_bytes / cfg.bandwidth_bytes_per_s
-                    self._bw_free_s = start
-                target = start + self._delay.sample(self._rng)
-                if not cfg.reorder:
-                    target = max(target, self._fifo_last.get(topic, -np.inf))
-                    self._fifo_last[topic] = target
-                targets.append(target)
-            return targets
 
 
 class Link:
@@ -273,7 +175,7 @@ class Link:
         ``dst_key`` publishes them on another key (a ROS 2 topic in the operator's domain,
         :mod:`channel.ros2`), ``attachment`` going with them unchanged.
         """
-        priority = TOPIC_PRIORITY.get(topic.split("/")[0], DEFAULT_PRIORITY)
+        priority = priority_of(topic)
         targets = self.impairer.admit(now_s, topic, len(payload), priority)
         if not targets:
             return

@@ -5,7 +5,8 @@ priority number first among messages due at the same time. The thread sleeps on
 a condition until shortly before the earliest target, then yields the CPU in a
 short spin until the target: a condition wait alone overshoots by 100-200 µs
 here. A message scheduled earlier than the current earliest wakes it. No thread
-or timer is made per message.
+or timer is made per message. The order itself is :class:`ReleaseQueue`'s, which
+has no clock: the offline lab releases from one in simulated time.
 
 Under load (a channel serving many robots releases a message every few tens of
 µs) the thread takes every message already due in one turn of the lock, so the
@@ -20,8 +21,11 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from typing import Generic, TypeVar
 
 import numpy as np
+
+T = TypeVar("T")
 
 
 class ReleaseStats:
@@ -83,7 +87,46 @@ SPIN_S = 0.0
 #: Most messages released in one turn of the lock.
 MAX_BATCH = 256
 
-_Entry = tuple[float, int, int, Callable[[], None], ReleaseStats | None]
+
+class ReleaseQueue(Generic[T]):
+    """The release rule on its own, with no thread and no clock: messages leave
+    by target time, lowest priority number first among messages due at the
+    same time, then in the order they were scheduled.
+
+    The live :class:`Scheduler` keeps its messages in one, on the monotonic
+    clock; the offline lab keeps its own in simulated time, so both release in
+    the same order. Not thread-safe: the scheduler holds its lock around it.
+    """
+
+    def __init__(self) -> None:
+        self._heap: list[tuple[float, int, int, T]] = []
+        self._counter = itertools.count()
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+    def push(self, target_s: float, priority: int, item: T) -> bool:
+        """Schedule ``item`` for ``target_s`` (s); whether it is now the earliest."""
+        entry = (target_s, priority, next(self._counter), item)
+        heapq.heappush(self._heap, entry)
+        return self._heap[0] is entry
+
+    def next_target_s(self) -> float:
+        """The earliest target (s); infinity when empty."""
+        return self._heap[0][0] if self._heap else math.inf
+
+    def pop_due(self, now_s: float, max_n: int | None = None) -> list[tuple[float, T]]:
+        """Take what is due at ``now_s`` (target at or before it), in release
+        order, at most ``max_n`` of them: ``(target_s, item)`` pairs."""
+        heap = self._heap
+        due: list[tuple[float, T]] = []
+        while heap and heap[0][0] <= now_s and (max_n is None or len(due) < max_n):
+            target, _, _, item = heapq.heappop(heap)
+            due.append((target, item))
+        return due
+
+
+_Release = tuple[Callable[[], None], ReleaseStats | None]
 
 
 class Scheduler:
@@ -95,9 +138,8 @@ class Scheduler:
     """
 
     def __init__(self, name: str = "release") -> None:
-        self._heap: list[_Entry] = []
+        self._queue: ReleaseQueue[_Release] = ReleaseQueue()
         self._cond = threading.Condition()
-        self._counter = itertools.count()
         self._stopping = False
         # Entries taken off the heap and not yet released: while there are any,
         # nothing may be released by a caller (it would overtake them).
@@ -118,10 +160,8 @@ class Scheduler:
         ``priority``: lower runs first among messages due together (commands
         before bulk data). ``stats``: where the release error is recorded.
         """
-        entry = (target_s, priority, next(self._counter), release, stats)
         with self._cond:
-            heapq.heappush(self._heap, entry)
-            if self._heap[0] is entry:
+            if self._queue.push(target_s, priority, (release, stats)):
                 self._cond.notify()
 
     def close(self, timeout_s: float = 1.0) -> None:
@@ -140,22 +180,20 @@ class Scheduler:
         if target_s > now:
             return False
         with self._cond:
-            return self._in_flight == 0 and (not self._heap or self._heap[0][0] > now)
+            return self._in_flight == 0 and self._queue.next_target_s() > now
 
-    def _take_due(self) -> list[_Entry] | None:
+    def _take_due(self) -> list[tuple[float, _Release]] | None:
         """Wait until something is due and pop it (with whatever else is due); ``None``
         once closed."""
-        heap = self._heap
+        queue = self._queue
         with self._cond:
             while True:
                 if self._stopping:
                     return None
                 now = time.monotonic()
-                wait = heap[0][0] - now if heap else math.inf
+                wait = queue.next_target_s() - now
                 if wait <= 0.0:
-                    due = [heapq.heappop(heap)]
-                    while heap and heap[0][0] <= now and len(due) < MAX_BATCH:
-                        due.append(heapq.heappop(heap))
+                    due = queue.pop_due(now, MAX_BATCH)
                     self._in_flight = len(due)
                     return due
                 if wait > SPIN_S:
@@ -171,7 +209,7 @@ class Scheduler:
 
     def _run(self) -> None:
         while (due := self._take_due()) is not None:
-            for target, _, _, release, stats in due:
+            for target, (release, stats) in due:
                 release()
                 if stats is not None:
                     stats.record(time.monotonic() - target)
