@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from conftest import start, write_config, zenoh_client
+from conftest import start, wait_until, write_config, zenoh_client
 
 from tp_common.wire import (
     CmdVel,
@@ -60,11 +60,43 @@ class PoseProbe:
     def __init__(self, session: zenoh.Session) -> None:
         self.ages_s: list[float] = []
         self.truth: list[Pose] = []
+        #: What the channel delivered to the robot (commands and e-stops).
+        self.delivered: list[bytes] = []
         self._lock = threading.Lock()
         self._subs = [
             session.declare_subscriber("tp/robot1/operator/in/pose", self._on_pose),
             session.declare_subscriber("tp/robot1/truth", self._on_truth),
+            session.declare_subscriber("tp/robot1/remote/in/**", self._on_delivered),
         ]
+
+    def _on_delivered(self, s: zenoh.Sample) -> None:
+        with self._lock:
+            self.delivered.append(s.payload.to_bytes())
+
+    def wait_landed(self, msg: bytes, timeout_s: float = 10.0) -> None:
+        """Wait until the channel has delivered ``msg`` to the robot."""
+
+        def landed() -> bool:
+            with self._lock:
+                return msg in self.delivered
+
+        wait_until(landed, timeout_s, "a message delivered to the robot")
+
+    def wait_at_rest(self, steps: int = 100, timeout_s: float = 10.0) -> None:
+        """Wait until ``steps`` more truths have arrived and the robot has moved
+        less than 0.2 mm over the last ``steps`` of them (below 1 mm/s at the
+        default 500 Hz: braked; the simulator's contact lets it creep slower)."""
+        with self._lock:
+            n0 = len(self.truth)
+
+        def at_rest() -> bool:
+            with self._lock:
+                if len(self.truth) < n0 + steps:
+                    return False
+                xs = [p.x for p in self.truth[-steps:]]
+            return max(xs) - min(xs) < 2e-4
+
+        wait_until(at_rest, timeout_s, "the robot to come to rest")
 
     def _on_pose(self, s: zenoh.Sample) -> None:
         p = decode_pose(s.payload.to_bytes())
@@ -162,31 +194,38 @@ def test_foreign_client_drives_robot_from_protocol_doc(
         probe = PoseProbe(session)
         probe.wait_for(100, timeout_s=30)
         pub = session.declare_publisher("tp/robot1/operator/out/cmd_vel")
+
+        def drive(seqs: range) -> None:
+            """Commands every 2 ms on absolute deadlines (so that 500 of them are
+            1 s of driving on a loaded machine too), until the last has landed."""
+            t0 = time.monotonic()
+            for i, seq in enumerate(seqs):
+                msg = encode_cmd_vel(CmdVel(seq, time.time_ns(), 0.2, 0.0, "foreign"))
+                pub.put(msg)
+                time.sleep(max(0.0, t0 + (i + 1) * 0.002 - time.monotonic()))
+            probe.wait_landed(msg)
+
         x_start = probe.truth[-1].x
-        for seq in range(500):  # 1 s at 0.2 m/s, within the acceleration limit
-            pub.put(encode_cmd_vel(CmdVel(seq, time.time_ns(), 0.2, 0.0, "foreign")))
-            time.sleep(0.002)
-        time.sleep(0.6)  # the watchdog brakes it once the commands stop
+        drive(range(500))  # 1 s at 0.2 m/s, within the acceleration limit
+        probe.wait_at_rest()  # the watchdog brakes it once the commands stop
         moved = probe.truth[-1].x - x_start
         assert 0.1 < moved < 0.3, moved
         assert np.median(probe.ages_s[-200:]) >= DELAY_S
 
         # An emergency stop latches: commands that follow do not move the robot.
         estop = session.declare_publisher("tp/robot1/operator/out/estop")
-        estop.put(encode_estop(EStop(0, time.time_ns(), True)))
-        time.sleep(0.2)
+        engage = encode_estop(EStop(0, time.time_ns(), True))
+        estop.put(engage)
+        probe.wait_landed(engage)
         x_stop = probe.truth[-1].x
-        for seq in range(500, 750):
-            pub.put(encode_cmd_vel(CmdVel(seq, time.time_ns(), 0.2, 0.0, "foreign")))
-            time.sleep(0.002)
+        drive(range(500, 750))
         assert abs(probe.truth[-1].x - x_stop) < 0.002
-        estop.put(encode_estop(EStop(1, time.time_ns(), False)))
-        time.sleep(0.2)
-        for seq in range(750, 1000):
-            pub.put(encode_cmd_vel(CmdVel(seq, time.time_ns(), 0.2, 0.0, "foreign")))
-            time.sleep(0.002)
-        time.sleep(0.2)
-        assert probe.truth[-1].x - x_stop > 0.03  # cleared: it obeys again
+        clear = encode_estop(EStop(1, time.time_ns(), False))
+        estop.put(clear)
+        probe.wait_landed(clear)
+        drive(range(750, 1000))
+        # Cleared: it obeys again (the truth comes in batches, a little after).
+        wait_until(lambda: probe.truth[-1].x - x_stop > 0.03, 10.0, "the robot to move again")
     finally:
         session.close()
 
@@ -212,7 +251,17 @@ def test_launcher_forwards_sigint(tmp_path: Path, endpoint: str) -> None:
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(8)
+    # SIGINT once the run is under way: the operator's commands reach the robot.
+    session = zenoh_client(endpoint)
+    try:
+        commands: list[bytes] = []
+        _sub = session.declare_subscriber(
+            "tp/robot1/remote/in/cmd_vel", lambda s: commands.append(s.payload.to_bytes())
+        )
+        wait_until(lambda: len(commands) >= 100 or p.poll() is not None, 120, "commands")
+    finally:
+        session.close()
+    assert p.poll() is None, "the run ended before its SIGINT"
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 0, err
