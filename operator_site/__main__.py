@@ -15,6 +15,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from operator_site.names import check_names
 from operator_site.web_viewer import WebViewer, probe
 from tp_common.cli import StopFlag, run_main
 from tp_common.config import ConfigError, RunConfig, check_operator_start
@@ -142,6 +143,7 @@ def check_listen(cfg: RunConfig, viewer: str | WebViewer) -> str | WebViewer:
 
 def _work(cfg: RunConfig, args: argparse.Namespace, stop: StopFlag) -> int:
     check_operator_start(cfg)  # before pybullet's import prints its banner
+    check_names(cfg)  # the loader knows no estimator, source or display names
     from operator_site.node import run_operator  # rerun and filters load only when running
 
     cfg = with_ui(cfg, args.ui)

@@ -44,32 +44,15 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from operator_site.shown import pose_styles
 from operator_site.web_viewer import PageServer, WebViewer
 from tp_common.config import ConfigError, RobotConfig, RoomConfig
 
 log = logging.getLogger("tp-operator")
 
-#: Colours of the poses on the display.
-COLORS: dict[str, tuple[int, int, int]] = {
-    "truth": (40, 200, 80),
-    "measured": (230, 70, 60),
-    "ekf": (240, 170, 30),
-    "asekf": (60, 130, 240),
-    "landing": (0, 220, 230),
-    "asekf_pmf": (150, 90, 230),
-    "replay": (230, 230, 230),
-    "dead_reckoning": (120, 120, 120),
-}
-LABELS = {
-    "truth": "truth",
-    "measured": "delayed measurement",
-    "ekf": "EKF (baseline)",
-    "asekf": "AS-EKF (now)",
-    "landing": "command lands here",
-    "asekf_pmf": "AS-EKF, lag pmf",
-    "replay": "replay EKF",
-    "dead_reckoning": "dead reckoning",
-}
+#: Colours and labels of the poses on the display (:func:`~operator_site.shown.pose_styles`).
+COLORS: dict[str, tuple[int, int, int]] = {n: c for n, (_, c) in pose_styles().items()}
+LABELS: dict[str, str] = {n: label for n, (label, _) in pose_styles().items()}
 _SOLID = rr.components.FillMode.Solid
 _WIRE = rr.components.FillMode.MajorWireframe
 #: How often the buffered plots are sent (s of display time).

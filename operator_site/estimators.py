@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -16,24 +17,12 @@ from estimator.ekf import Ekf
 from estimator.pmf import Cdf, OnlinePmf, horizon_from_cdf, pmf_from_cdf
 from estimator.replay import DeadReckoning, DelayedMeasurement, ReplayEkf
 from estimator.replay_dyn import ReplayDynEkf
-from tp_common.config import (
-    ESTIMATOR_NAMES,
-    HORIZON_QUANTILE,
-    MAX_HORIZON_STEPS,
-    EstimatorConfig,
-)
+from tp_common.config import HORIZON_QUANTILE, MAX_HORIZON_STEPS, ConfigError, EstimatorConfig
 
-#: The estimators that predict with the nominal kinematics and so take
-#: ``[estimator] command_gains`` (the dynamics filters have gains of their own).
-KINEMATIC = frozenset({"ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning"})
 #: The horizon derived from a delay model covers its :data:`HORIZON_QUANTILE` ...
 #: times this margin, plus :data:`HORIZON_EXTRA_STEPS` for the transport.
 HORIZON_MARGIN = 1.2
 HORIZON_EXTRA_STEPS = 5
-
-assert set(ESTIMATOR_NAMES) == {
-    "measured", "ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning", "asekf_dyn", "replay_dyn"
-}  # fmt: skip
 
 
 def noise_matrices(cfg: EstimatorConfig, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -82,6 +71,104 @@ def resolve_horizon(
     return min(MAX_HORIZON_STEPS, margins)
 
 
+@dataclass(frozen=True)
+class Build:
+    """What every estimator of a run is built from: the configuration, the start
+    pose ``x0`` (3,), the tick ``dt_s`` (s), the noise matrices (3 x 3), the
+    horizon ``N`` (ticks) and the feedback delay's distribution (s), if known."""
+
+    cfg: EstimatorConfig
+    x0: np.ndarray
+    dt_s: float
+    P0: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    N: int
+    delay_cdf: Cdf | None
+
+
+@dataclass(frozen=True)
+class EstimatorEntry:
+    """An estimator a run may compare (``[estimator] run``): how it is built,
+    how the display, the console and the lab's tables name and draw it."""
+
+    factory: Callable[[Build], Estimator]
+    #: Its name on the display and the console.
+    label: str
+    #: Its name in the lab's printed tables and figures.
+    short_label: str
+    #: (r, g, b), 0 to 255: its colour on the display, the console and the figures.
+    colour: tuple[int, int, int]
+    #: It predicts with the nominal kinematics and so takes ``[estimator]
+    #: command_gains`` (the dynamics filters have gains of their own).
+    kinematic: bool = False
+
+
+def _measured(b: Build) -> Estimator:
+    return DelayedMeasurement(x0=b.x0)
+
+
+def _ekf(b: Build) -> Estimator:
+    return Ekf(x0=b.x0, P0=b.P0, Q=b.Q, R=b.R, velocity_noise=b.cfg.velocity_noise)
+
+
+def _asekf(b: Build) -> Estimator:
+    return AsEkf(x0=b.x0, P0=b.P0, Q=b.Q, R=b.R, horizon_steps=b.N, gate_chi2=b.cfg.gate_chi2,
+                 velocity_noise=b.cfg.velocity_noise)  # fmt: skip
+
+
+def _asekf_pmf(b: Build) -> Estimator:
+    learner = None
+    if b.cfg.pmf_source == "online":
+        learner = OnlinePmf(b.N, b.cfg.pmf_forgetting)
+        pmf = learner.pmf
+    elif b.delay_cdf is None:
+        raise ValueError("asekf_pmf needs the delay model")
+    else:
+        pmf = pmf_from_cdf(b.delay_cdf, 1.0 / b.dt_s, b.N)
+    return AsEkfPmf(x0=b.x0, P0=b.P0, Q=b.Q, R=b.R, pmf=pmf, gate_chi2=b.cfg.gate_chi2,
+                    learner=learner, velocity_noise=b.cfg.velocity_noise)  # fmt: skip
+
+
+def _replay(b: Build) -> Estimator:
+    return ReplayEkf(x0=b.x0, P0=b.P0, Q=b.Q, R=b.R, horizon_steps=b.N, dt_s=b.dt_s,
+                     gate_chi2=b.cfg.gate_chi2, velocity_noise=b.cfg.velocity_noise)  # fmt: skip
+
+
+def _dead_reckoning(b: Build) -> Estimator:
+    return DeadReckoning(x0=b.x0, horizon_steps=b.N, dt_s=b.dt_s)
+
+
+def _asekf_dyn(b: Build) -> Estimator:
+    return AsEkfDyn(x0=b.x0, P0=b.P0, Q=b.Q, R=b.R, horizon_steps=b.N,
+                    **dynamics_settings(b.cfg, b.dt_s))  # fmt: skip
+
+
+def _replay_dyn(b: Build) -> Estimator:
+    return ReplayDynEkf(x0=b.x0, P0=b.P0, Q=b.Q, R=b.R, horizon_steps=b.N, dt_s=b.dt_s,
+                        **dynamics_settings(b.cfg, b.dt_s))  # fmt: skip
+
+
+#: The estimators a run may compare, by their name in ``[estimator] run``: the
+#: one table the loader's callers, the display, the console and the lab read.
+ESTIMATORS: dict[str, EstimatorEntry] = {
+    "measured": EstimatorEntry(_measured, "delayed measurement", "delayed", (230, 70, 60)),
+    "ekf": EstimatorEntry(_ekf, "EKF (baseline)", "EKF", (240, 170, 30), kinematic=True),
+    "asekf": EstimatorEntry(_asekf, "AS-EKF (now)", "AS-EKF", (60, 130, 240), kinematic=True),
+    "asekf_pmf": EstimatorEntry(
+        _asekf_pmf, "AS-EKF, lag pmf", "AS-EKF pmf", (150, 90, 230), kinematic=True
+    ),
+    "replay": EstimatorEntry(_replay, "replay EKF", "replay", (230, 230, 230), kinematic=True),
+    "dead_reckoning": EstimatorEntry(
+        _dead_reckoning, "dead reckoning", "dead reck.", (120, 120, 120), kinematic=True
+    ),
+    "asekf_dyn": EstimatorEntry(_asekf_dyn, "AS-EKF, dynamics", "AS-EKF dyn", (31, 119, 180)),
+    "replay_dyn": EstimatorEntry(_replay_dyn, "replay, dynamics", "replay dyn", (170, 170, 120)),
+}
+#: The estimators that take ``[estimator] command_gains``.
+KINEMATIC = frozenset(n for n, e in ESTIMATORS.items() if e.kinematic)
+
+
 def make_estimators(
     cfg: EstimatorConfig,
     x0: np.ndarray,
@@ -97,38 +184,30 @@ def make_estimators(
     :func:`resolve_horizon`) and gives the pmf of ``asekf_pmf``.
     """
     P0, Q, R = noise_matrices(cfg, dt_s)
-    rate = 1.0 / dt_s
-    N = resolve_horizon(cfg, delay_cdf, rate, jitter_s)
-    gate = cfg.gate_chi2
-    vn = cfg.velocity_noise
+    N = resolve_horizon(cfg, delay_cdf, 1.0 / dt_s, jitter_s)
+    build = Build(cfg, np.asarray(x0), dt_s, P0, Q, R, N, delay_cdf)
     out: dict[str, Estimator] = {}
     for name in names if names is not None else cfg.run:
-        est: EstimatorBase
-        if name == "measured":
-            est = DelayedMeasurement(x0)
-        elif name == "ekf":
-            est = Ekf(x0, P0, Q, R, velocity_noise=vn)
-        elif name == "asekf":
-            est = AsEkf(x0, P0, Q, R, N, gate, vn)
-        elif name == "asekf_pmf" and cfg.pmf_source == "online":
-            learner = OnlinePmf(N, cfg.pmf_forgetting)
-            est = AsEkfPmf(x0, P0, Q, R, learner.pmf, gate, learner=learner, velocity_noise=vn)
-        elif name == "asekf_pmf":
-            if delay_cdf is None:
-                raise ValueError("asekf_pmf needs the delay model")
-            pmf = pmf_from_cdf(delay_cdf, rate, N)
-            est = AsEkfPmf(x0, P0, Q, R, pmf, gate, velocity_noise=vn)
-        elif name == "replay":
-            est = ReplayEkf(x0, P0, Q, R, N, dt_s, gate, vn)
-        elif name == "asekf_dyn":
-            est = AsEkfDyn(x0, P0, Q, R, N, **dynamics_settings(cfg, dt_s))
-        elif name == "replay_dyn":
-            est = ReplayDynEkf(x0, P0, Q, R, N, dt_s, **dynamics_settings(cfg, dt_s))
-        elif name == "dead_reckoning":
-            est = DeadReckoning(x0, N, dt_s)
-        else:
+        entry = ESTIMATORS.get(name)
+        if entry is None:
             raise ValueError(f"unknown estimator {name!r}")
-        if name in KINEMATIC:
+        est = entry.factory(build)
+        if entry.kinematic:
+            if not isinstance(est, EstimatorBase):
+                raise TypeError(f"{name}: a kinematic estimator takes command gains")
             est.set_command_gains(*cfg.command_gains)
         out[name] = est
     return out
+
+
+def check_estimator_names(names: Sequence[str], key: str = "estimator.run") -> None:
+    """Check that each of ``names`` is a registered estimator.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key``, the first unknown name and the known ones.
+    """
+    for name in names:
+        if name not in ESTIMATORS:
+            raise ConfigError(key, name, f"not one of {', '.join(ESTIMATORS)}")

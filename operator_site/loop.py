@@ -79,7 +79,7 @@ from operator_site.shown import DISPLAYS, Shown, covariance_uncertainty_m, unsee
 from operator_site.sources import CommandSource
 from tp_common.bounded import LruDict
 from tp_common.config import RunConfig
-from tp_common.model.room import ScriptedPath
+from tp_common.model.people import ScriptedPath
 from tp_common.wire import CameraFrame, CmdVel, Pose
 
 log = logging.getLogger("tp-operator")

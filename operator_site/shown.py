@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tp_common.config import DISPLAY_MODES
+from operator_site.estimators import ESTIMATORS
+from tp_common.config import ConfigError
 
 
 @dataclass(frozen=True)
@@ -50,22 +51,52 @@ class Shown:
 class Display:
     """A display mode: the estimator whose state it draws, whether it rolls it
     forward to where the command sent now lands, and whether it is a picture
-    of the past (the newest delayed pose) rather than an estimate of now."""
+    of the past (the newest delayed pose) rather than an estimate of now; its
+    label, and its colour (r, g, b, 0 to 255) where it is drawn apart from its
+    estimator (None: the estimator's)."""
 
     estimator: str
+    label: str
     landing: bool = False
     of_the_past: bool = False
+    colour: tuple[int, int, int] | None = None
 
 
-#: The display modes an operator model can steer on.
+#: The display modes an operator model can steer on (``[operator.task] display``).
 DISPLAYS: dict[str, Display] = {
-    "delayed": Display("measured", of_the_past=True),
-    "ekf": Display("ekf"),
-    "asekf": Display("asekf"),
-    "asekf_dyn": Display("asekf_dyn"),
-    "landing": Display("asekf", landing=True),
+    "delayed": Display("measured", "delayed pose", of_the_past=True),
+    "ekf": Display("ekf", "EKF (baseline)"),
+    "asekf": Display("asekf", "AS-EKF (now)"),
+    "asekf_dyn": Display("asekf_dyn", "AS-EKF, dynamics"),
+    "landing": Display("asekf", "command lands here", landing=True, colour=(0, 220, 230)),
 }
-assert tuple(DISPLAYS) == DISPLAY_MODES
+
+
+def check_display(name: str, key: str = "operator.task.display") -> None:
+    """Check that ``name`` is a registered display mode.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key``.
+    """
+    if name not in DISPLAYS:
+        raise ConfigError(key, name, f"not one of {', '.join(DISPLAYS)}")
+
+
+#: The colour of the true pose (r, g, b, 0 to 255), drawn beside the estimates.
+TRUTH_COLOUR = (40, 200, 80)
+
+
+def pose_styles() -> dict[str, tuple[str, tuple[int, int, int]]]:
+    """How each pose a display may draw is labelled and coloured, by its name:
+    the truth, every registered estimator and each display mode drawn apart from
+    its estimator (the landing pose). The rerun display and the browser console
+    (in its hello message) both read this."""
+    out = {"truth": ("truth", TRUTH_COLOUR)}
+    out.update({n: (e.label, e.colour) for n, e in ESTIMATORS.items()})
+    out.update({n: (d.label, d.colour) for n, d in DISPLAYS.items() if d.colour is not None})
+    return out
 
 
 def covariance_uncertainty_m(P: np.ndarray, half_length_m: float) -> float:
@@ -84,4 +115,13 @@ def unseen_motion_m(applied: np.ndarray, dt_s: float, half_length_m: float) -> f
     return float((a[:, 0].sum() + half_length_m * a[:, 1].sum()) * dt_s)
 
 
-__all__ = ["DISPLAYS", "Display", "Shown", "covariance_uncertainty_m", "unseen_motion_m"]
+__all__ = [
+    "DISPLAYS",
+    "TRUTH_COLOUR",
+    "Display",
+    "Shown",
+    "check_display",
+    "covariance_uncertainty_m",
+    "pose_styles",
+    "unseen_motion_m",
+]

@@ -40,6 +40,7 @@ import time
 import tty
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
@@ -48,7 +49,7 @@ import numpy as np
 from estimator import motion
 from operator_site.paths import PlannedPath, raster_path
 from operator_site.shown import Shown
-from tp_common.config import COMMAND_SOURCES, ConfigError, OperatorConfig, RobotConfig
+from tp_common.config import ConfigError, OperatorConfig, RobotConfig
 from tp_common.task import read_task
 from tp_common.trajectory import read_waypoints
 
@@ -723,34 +724,64 @@ def _move_and_wait(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> Comma
     )
 
 
-#: How each command source ``[operator] source`` may name is built from the
-#: operator's configuration, the robot's and the command period (s).
-SOURCES: dict[str, Callable[[OperatorConfig, RobotConfig, float], CommandSource]] = {
-    "raster": _raster,
-    "waypoints": _waypoints,
-    "keyboard": _keyboard,
-    "web": _web,
-    "pursuit": _pursuit,
-    "move_and_wait": _move_and_wait,
+@dataclass(frozen=True)
+class SourceEntry:
+    """A command source ``[operator] source`` may name: how it is built from the
+    operator's configuration, the robot's and the command period (s), its label,
+    and what it needs."""
+
+    factory: Callable[[OperatorConfig, RobotConfig, float], CommandSource]
+    label: str
+    #: An operator model driving a task: it needs ``[operator.task] file``.
+    task_driver: bool = False
+
+
+#: The command sources, by their name in ``[operator] source``.
+SOURCES: dict[str, SourceEntry] = {
+    "raster": SourceEntry(_raster, "raster scan"),
+    "waypoints": SourceEntry(_waypoints, "waypoints file"),
+    "keyboard": SourceEntry(_keyboard, "keyboard (terminal)"),
+    "web": SourceEntry(_web, "browser console"),
+    "pursuit": SourceEntry(_pursuit, "operator model: pursuit", task_driver=True),
+    "move_and_wait": SourceEntry(_move_and_wait, "operator model: move and wait", task_driver=True),
 }
-assert tuple(SOURCES) == COMMAND_SOURCES
+#: The sources that are operator models driving a task.
+TASK_DRIVERS = tuple(n for n, e in SOURCES.items() if e.task_driver)
+
+
+def check_source(op: OperatorConfig) -> None:
+    """Check that ``[operator] source`` is registered and has what it needs.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``operator.source``.
+    """
+    entry = SOURCES.get(op.source)
+    if entry is None:
+        raise ConfigError("operator.source", op.source, f"not one of {', '.join(SOURCES)}")
+    if entry.task_driver and not op.task.file:
+        raise ConfigError("operator.source", op.source, "needs [operator.task] file")
 
 
 def make_source(op: OperatorConfig, robot: RobotConfig, dt_s: float) -> CommandSource:
     """The command source ``[operator] source`` names."""
-    return SOURCES[op.source](op, robot, dt_s)
+    return SOURCES[op.source].factory(op, robot, dt_s)
 
 
 __all__ = [
     "SOURCES",
+    "TASK_DRIVERS",
     "CommandSource",
     "EStopHold",
     "KeyboardSource",
     "MoveAndWaitDriver",
     "PathSource",
     "PursuitDriver",
+    "SourceEntry",
     "WaypointSource",
     "WebSource",
+    "check_source",
     "make_source",
     "read_waypoints",
 ]

@@ -544,7 +544,8 @@ class TaskConfig:
 
     #: A task file (``config/tasks/*.toml``, :mod:`tp_common.task`); "": none.
     file: str
-    #: The pose the operator model steers on: one of :data:`DISPLAY_MODES`.
+    #: The pose the operator model steers on: a display mode the operator
+    #: registers (``operator_site/shown.py``; the operator checks it at its start).
     display: str
     reaction_time_s: float
     linear_mps: float
@@ -563,8 +564,6 @@ class TaskConfig:
     corner_m: float
 
     def validate(self) -> None:
-        if self.display not in DISPLAY_MODES:
-            raise _FieldError("display", f"must be one of {', '.join(DISPLAY_MODES)}")
         _non_negative(self, "reaction_time_s")
         _positive(self, "linear_mps", "angular_radps", "heading_gain_per_s", "tolerance_m",
                   "wait_uncertainty_m", "wait_feedback_age_s", "timeout_s", "corner_m")  # fmt: skip
@@ -572,13 +571,6 @@ class TaskConfig:
             raise _FieldError("resume_fraction", "must be in (0, 1]")
 
 
-#: The poses a display shows that an operator model can steer on
-#: (:data:`operator_site.shown.DISPLAYS`).
-DISPLAY_MODES = ("delayed", "ekf", "asekf", "asekf_dyn", "landing")
-#: The command sources the operator can drive with.
-COMMAND_SOURCES = ("raster", "waypoints", "keyboard", "web", "pursuit", "move_and_wait")
-#: The command sources that are operator models driving a task.
-TASK_DRIVERS = ("pursuit", "move_and_wait")
 #: How the console sends the camera frames and the predicted view to a page.
 IMAGE_FORMATS = ("raw", "jpeg")
 
@@ -708,18 +700,16 @@ class OperatorConfig:
             raise _FieldError("interface", f"must be one of {', '.join(INTERFACES)}")
         _positive(self, "rate_hz", "command_rate_hz", "display_rate_hz", "wait_for_robot_s",
                   "feedback_timeout_s")  # fmt: skip
+    #: A command source the operator registers (``operator_site/sources.py``): the
+    #: loader holds no list of them, the operator checks the name at its start.
         _at_most(self, MAX_RATE_HZ, "rate_hz")
         _non_negative(self, "settle_s", "view_rate_hz", "view_error_rate_hz", "fuse_interval_s")
         if self.command_rate_hz > self.rate_hz:
             raise _FieldError("command_rate_hz", f"must be at most rate_hz ({self.rate_hz:g})")
         if not self.out_dir:
             raise _FieldError("out_dir", "must not be empty")
-        if self.source not in COMMAND_SOURCES:
-            raise _FieldError("source", f"must be one of {', '.join(COMMAND_SOURCES)}")
         if self.source == "waypoints" and not self.waypoints.file:
             raise _FieldError("source", "waypoints needs [operator.waypoints] file")
-        if self.source in TASK_DRIVERS and not self.task.file:
-            raise _FieldError("source", f"{self.source} needs [operator.task] file")
 
     @property
     def dt_s(self) -> float:
@@ -744,10 +734,6 @@ class OperatorConfig:
 
 #: Where the pmf mode's delay pmf comes from.
 PMF_SOURCES = ("model", "online")
-#: The estimators a run may compare.
-ESTIMATOR_NAMES = (
-    "measured", "ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning", "asekf_dyn", "replay_dyn"
-)  # fmt: skip
 #: Where asekf_dyn's response parameters come from.
 DYNAMICS_SOURCES = ("online", "calibration")
 
@@ -813,6 +799,8 @@ class EstimatorConfig:
     p0_xy_m2: float
     p0_yaw_rad2: float
     dynamics: DynamicsConfig
+    #: Estimators the operator registers (``operator_site/estimators.py``): the
+    #: loader holds no list of them, the operator checks the names at its start.
     #: A calibration file (``tp-calibrate``) whose ``[estimator]`` tables are merged
     #: over this section by the loader; "" for none. After loading, the resolved
     #: absolute path of the file that was merged.
@@ -821,9 +809,6 @@ class EstimatorConfig:
     def validate(self) -> None:
         if not self.run:
             raise _FieldError("run", "must name at least one estimator")
-        for name in self.run:
-            if name not in ESTIMATOR_NAMES:
-                raise _FieldError("run", f"{name!r} is not one of {', '.join(ESTIMATOR_NAMES)}")
         _non_negative(self, "horizon_steps", "gate_chi2")
         _at_most(self, MAX_HORIZON_STEPS, "horizon_steps")
         if self.pmf_source not in PMF_SOURCES:

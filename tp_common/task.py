@@ -38,7 +38,7 @@ geometry: what the metrics count as a contact is what stops the robot.
 Geometry is planar: the footprint is the base's rectangle (``[robot]
 base_length_m`` x ``base_width_m``, centred on the pose), boxes their
 rectangles, walls the slabs around the floor, people discs at their scripted
-positions (:class:`~tp_common.model.room.ScriptedPath`) at the simulation time
+positions (:class:`~tp_common.model.people.ScriptedPath`) at the simulation time
 of each sample.
 """
 
@@ -248,7 +248,7 @@ def contacts(
     """For each obstacle of the room (box, wall, person) that the footprint at
     ``poses`` (k, 3) ever touches, the samples (k,) at which it does; people are
     where their scripts put them at ``sim_t_s`` (k,) (s)."""
-    from tp_common.model.room import ScriptedPath
+    from tp_common.model.people import ScriptedPath
 
     c, yaw = poses[:, :2], poses[:, 2]
     half = (0.5 * robot.base_length_m, 0.5 * robot.base_width_m)
@@ -294,7 +294,7 @@ class RoomContact:
     """
 
     def __init__(self, room: RoomConfig, robot: RobotConfig) -> None:
-        from tp_common.model.room import ScriptedPath
+        from tp_common.model.people import ScriptedPath
 
         self._half = (0.5 * robot.base_length_m, 0.5 * robot.base_width_m)
         #: The footprint's circumscribed radius (m): the broad phase.

@@ -42,16 +42,20 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from operator_site.estimators import make_estimators, resolve_horizon
+from operator_site.estimators import (
+    ESTIMATORS,
+    check_estimator_names,
+    make_estimators,
+    resolve_horizon,
+)
 from operator_site.metrics import pose_errors
+from operator_site.names import check_names
 from operator_site.paths import raster_path
-from operator_site.shown import DISPLAYS
+from operator_site.shown import DISPLAYS, check_display
+from operator_site.sources import TASK_DRIVERS
 from tp_common import jsonio, tomlfile
 from tp_common.cli import EXIT_USAGE
 from tp_common.config import (
-    DISPLAY_MODES,
-    ESTIMATOR_NAMES,
-    TASK_DRIVERS,
     ConfigError,
     RunConfig,
     as_table,
@@ -72,17 +76,8 @@ from tp_lab.offline import (
     simulate_trajectory,
 )
 
-#: Names used in the printed Table 1.
-LABELS = {
-    "measured": "delayed",
-    "ekf": "EKF",
-    "asekf": "AS-EKF",
-    "asekf_pmf": "AS-EKF pmf",
-    "replay": "replay",
-    "dead_reckoning": "dead reck.",
-    "asekf_dyn": "AS-EKF dyn",
-    "replay_dyn": "replay dyn",
-}
+#: Names used in the printed Table 1 and the figures (the estimators' registry).
+LABELS = {n: e.short_label for n, e in ESTIMATORS.items()}
 METRICS = ("rmse_mm", "mean_mm", "max_mm", "heading_rmse_deg")
 #: The estimators a live operator runs at 500 Hz beside the robot and the channel
 #: on a 2-core machine; the pmf mode and replay (each a pass over its history
@@ -227,6 +222,7 @@ def _parse_scenarios(
                 cfg = parse_config(over, default=base_table)
                 check_horizon(cfg)  # the offline estimators' horizon
             except ConfigError as exc:
+                check_names(cfg)  # the operator's registries: the loader has no lists
                 raise ConfigError(f"scenario.{sname}.{exc.key}", exc.value, exc.reason) from None
             label = label0
             if value is not None:
@@ -270,12 +266,8 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
         raise ConfigError("experiment.name", name, "must be a file name (no / or leading .)")
     seeds = e.get("seeds", 3)
     check_seeds(seeds, "experiment.seeds")
-    estimators = _strings(e.get("estimators", list(ESTIMATOR_NAMES)), "experiment.estimators")
-    for est in estimators:
-        if est not in ESTIMATOR_NAMES:
-            raise ConfigError(
-                "experiment.estimators", est, f"not one of {', '.join(ESTIMATOR_NAMES)}"
-            )
+    estimators = _strings(e.get("estimators", list(ESTIMATORS)), "experiment.estimators")
+    check_estimator_names(estimators, "experiment.estimators")
     baseline = e.get("baseline", "ekf")
     if baseline not in estimators:
         raise ConfigError("experiment.baseline", baseline, "must be one of the estimators")
@@ -295,11 +287,10 @@ def parse_experiment(raw: dict[str, Any], where: str = "experiment") -> Experime
     task = e.get("task")
     if task is not None and (not isinstance(task, str) or not task):
         raise ConfigError("experiment.task", task, "must be a task file (config/tasks/*.toml)")
-    displays = _strings(e.get("displays", list(DISPLAY_MODES) if task is not None else []),
+    displays = _strings(e.get("displays", list(DISPLAYS) if task is not None else []),
                         "experiment.displays")  # fmt: skip
     for d in displays:
-        if d not in DISPLAY_MODES:
-            raise ConfigError("experiment.displays", d, f"not one of {', '.join(DISPLAY_MODES)}")
+        check_display(d, "experiment.displays")
     driver = e.get("driver", "move_and_wait")
     if driver not in TASK_DRIVERS:
         raise ConfigError("experiment.driver", driver, f"not one of {', '.join(TASK_DRIVERS)}")
@@ -574,10 +565,8 @@ def _moving_mean(x: np.ndarray, w: int) -> np.ndarray:
 
 
 def _figure_colors() -> dict[str, str]:
-    from operator_site.display import COLORS  # rerun is imported only when drawing
-
     # The display's colours, but replay's light grey would vanish on white paper.
-    colors = {n: "#{:02x}{:02x}{:02x}".format(*c) for n, c in COLORS.items()}
+    colors = {n: "#{:02x}{:02x}{:02x}".format(*e.colour) for n, e in ESTIMATORS.items()}
     colors["replay"] = "#444444"
     return colors
 

@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from operator_site.loop import DisplayFrame
+from operator_site.shown import pose_styles
 from tp_common.config import RunConfig
 from tp_common.ratelimit import LogThrottle
 from tp_common.wire import WireError
@@ -279,7 +280,8 @@ def state_message(
 def hello_message(cfg: RunConfig, page: str) -> str:
     """What a page is told once, when it connects: the room (walls, furniture),
     the robot's size and limits, the camera's size, the image format, the
-    deadman's heartbeat, the speed steps and its own name."""
+    deadman's heartbeat, the speed steps, its own name, and each pose's label
+    and colour (``poses``: the registries', so the page keeps no copy)."""
     room, robot, op = cfg.remote.room, cfg.robot, cfg.operator
     ui = op.ui
     return json.dumps(
@@ -311,6 +313,8 @@ def hello_message(cfg: RunConfig, page: str) -> str:
             "deadman_timeout_s": ui.deadman_timeout_s,
             "speed_steps": list(ui.speed_steps),
             "feedback_timeout_s": op.feedback_timeout_s,
+            "poses": {n: {"label": label, "color": "rgb({},{},{})".format(*c)}
+                      for n, (label, c) in pose_styles().items()},
         },
         separators=(",", ":"),
     )  # fmt: skip

@@ -76,3 +76,72 @@ def test_the_checker_catches_a_crossing(tmp_path: Path) -> None:
     bad = tmp_path / "x.py"
     bad.write_text("from remote_site.safety import CommandGate\nimport zenoh\n")
     assert _imports(bad) == [(1, "remote_site.safety"), (2, "zenoh")]
+
+
+def _registered_names() -> set[str]:
+    from operator_site.estimators import ESTIMATORS
+    from operator_site.shown import DISPLAYS
+    from operator_site.sources import SOURCES
+
+    return set(ESTIMATORS) | set(SOURCES) | set(DISPLAYS)
+
+
+def test_the_config_loader_holds_no_name_lists() -> None:
+    """The estimators, command sources and display modes are their rooms'
+    tables: a tuple, list, set or dict of their names in the loader would be a
+    copy that drifts (the operator checks the names at its start)."""
+    path = ROOT / "tp_common" / "config.py"
+    names = _registered_names()
+    bad = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Tuple | ast.List | ast.Set | ast.Dict):
+            items = node.keys if isinstance(node, ast.Dict) else node.elts
+            listed = {i.value for i in items if isinstance(i, ast.Constant)}
+            if listed & names and len(listed) > 1:
+                bad.append(f"config.py:{node.lineno} lists {sorted(listed & names)}")
+        elif isinstance(node, ast.Name) and node.id in (
+            "ESTIMATOR_NAMES", "COMMAND_SOURCES", "DISPLAY_MODES", "TASK_DRIVERS"
+        ):  # fmt: skip
+            bad.append(f"config.py:{node.lineno} names {node.id}")
+    assert bad == []
+
+
+def _module_path(module: str) -> Path | None:
+    base = ROOT.joinpath(*module.split("."))
+    for p in (base.with_suffix(".py"), base / "__init__.py"):
+        if p.exists():
+            return p
+    return None
+
+
+def _reachable(module: str) -> dict[str, str]:
+    """Every module an import of ``module`` may load, lazy imports in functions
+    included, each with the project module that imports it first."""
+    seen: dict[str, str] = {module: ""}
+    todo = [module]
+    while todo:
+        mod = todo.pop()
+        path = _module_path(mod)
+        if path is None:
+            continue
+        for _, imported in _imports(path):
+            parts = imported.split(".")
+            # Importing a.b.c loads a and a.b first.
+            for i in range(1, len(parts) + 1):
+                name = ".".join(parts[:i])
+                if name not in seen:
+                    seen[name] = mod
+                    todo.append(name)
+    return seen
+
+
+def test_the_operator_loop_loads_no_simulator() -> None:
+    """The operator's loop is numerics and geometry: nothing it imports, even
+    lazily, reaches pybullet (the robot's simulation and the renderer own it)."""
+    reach = _reachable("operator_site.loop")
+    bad = {m: by for m, by in reach.items() if m.split(".")[0] in ("pybullet", "pybullet_data")}
+    assert bad == {}
+
+
+def test_the_reach_checker_follows_lazy_imports() -> None:
+    assert "pybullet" in _reachable("tp_common.model.room")

@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from estimator.base import Estimator
-from operator_site.estimators import make_estimators
-from tp_common.config import ESTIMATOR_NAMES, RunConfig
+from operator_site.estimators import ESTIMATORS, make_estimators
+from tp_common.config import RunConfig
 from tp_common.model.delays import ConstantDelay
 
+#: Every registered estimator: one that joins the registry is tested here too.
+ESTIMATOR_NAMES = tuple(ESTIMATORS)
 DT_S = 0.002
 LAG = 20
 

@@ -12,11 +12,10 @@ import numpy as np
 import pytest
 
 from estimator import motion
+from operator_site.names import check_names
 from operator_site.shown import DISPLAYS, Shown, unseen_motion_m
 from operator_site.sources import SOURCES, MoveAndWaitDriver, PursuitDriver, make_source
 from tp_common.config import (
-    COMMAND_SOURCES,
-    DISPLAY_MODES,
     BoxConfig,
     ConfigError,
     PersonConfig,
@@ -188,15 +187,16 @@ def test_a_bad_task_file_is_refused_naming_the_key(tmp_path: Path) -> None:
         read_task(bad)
     with pytest.raises(ConfigError, match=r"operator\.task\.file"):
         read_task(tmp_path / "missing.toml")
+    # The loader knows no source or display names: the operator checks them at its start.
     with pytest.raises(ConfigError, match=r"operator\.source"):
-        parse_config({"operator": {"source": "pursuit"}})  # no task file
+        check_names(parse_config({"operator": {"source": "pursuit"}}))  # no task file
     with pytest.raises(ConfigError, match=r"operator\.task\.display"):
-        parse_config({"operator": {"task": {"display": "psychic"}}})
+        check_names(parse_config({"operator": {"task": {"display": "psychic"}}}))
 
 
 def test_every_command_source_and_display_mode_is_registered() -> None:
-    assert tuple(SOURCES) == COMMAND_SOURCES
-    assert tuple(DISPLAYS) == DISPLAY_MODES
+    assert {"raster", "waypoints", "keyboard", "web", "pursuit", "move_and_wait"} <= set(SOURCES)
+    assert {"delayed", "ekf", "asekf", "asekf_dyn", "landing"} <= set(DISPLAYS)
     cfg = parse_config({"operator": {"source": "move_and_wait",
                                      "task": {"file": "config/tasks/stop.toml"}}})  # fmt: skip
     src = make_source(cfg.operator, cfg.robot, cfg.operator.command_dt_s)

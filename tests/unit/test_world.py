@@ -19,7 +19,7 @@ from tp_common.config import (
     load_config,
     parse_config,
 )
-from tp_common.model.room import ScriptedPath
+from tp_common.model.people import ScriptedPath
 
 DT_S = 1.0 / 500.0
 

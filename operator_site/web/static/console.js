@@ -11,16 +11,10 @@
 "use strict";
 
 (() => {
-  const COLORS = {
-    truth: "rgb(40,200,80)", measured: "rgb(230,70,60)", ekf: "rgb(240,170,30)",
-    asekf: "rgb(60,130,240)", landing: "rgb(0,220,230)", asekf_pmf: "rgb(150,90,230)",
-    replay: "rgb(230,230,230)", dead_reckoning: "rgb(120,120,120)",
-  };
-  const LABELS = {
-    truth: "truth", measured: "delayed pose", ekf: "EKF (baseline)", asekf: "AS-EKF (now)",
-    landing: "command lands here", asekf_pmf: "AS-EKF, lag pmf", replay: "replay EKF",
-    dead_reckoning: "dead reckoning", asekf_dyn: "AS-EKF, dynamics", replay_dyn: "replay, dynamics",
-  };
+  // Each pose's label and colour come from the server (its hello: the
+  // operator's registries), so the page keeps no copy of them.
+  const colorOf = (name) => (hello && hello.poses[name] ? hello.poses[name].color : "#ccc");
+  const labelOf = (name) => (hello && hello.poses[name] ? hello.poses[name].label : name);
   // Drawn back to front: the estimate of now on top, the delayed pose above the
   // EKF (which sits on it: it takes each late pose for a current one).
   const ORDER = ["truth", "ekf", "measured", "landing", "asekf"];
@@ -232,10 +226,10 @@
         const sw = document.createElement("td");
         const swatch = document.createElement("span");
         swatch.className = "sw";
-        swatch.style.background = COLORS[name] || "#ccc";  // CSSOM: allowed by the page's CSP
+        swatch.style.background = colorOf(name);  // CSSOM: allowed by the page's CSP
         sw.append(swatch);
         const label = document.createElement("td");
-        label.textContent = LABELS[name] || name;
+        label.textContent = labelOf(name);
         const value = document.createElement("td");
         value.id = `error-${name}`;
         tr.append(sw, label, value);
@@ -324,7 +318,7 @@
     if (!layers || t.length - from < 2) return;
     const { X, Y } = layers;
     const ctx = layers.trails.getContext("2d");
-    ctx.strokeStyle = COLORS[name] || "#ccc";
+    ctx.strokeStyle = colorOf(name);
     ctx.globalAlpha = 0.55;
     ctx.lineWidth = 1.5;
     ctx.beginPath();
@@ -375,8 +369,8 @@
       ctx.save();
       ctx.translate(X(x), Y(y));
       ctx.rotate(-yaw);
-      ctx.strokeStyle = COLORS[n] || "#ccc";
-      ctx.fillStyle = COLORS[n] || "#ccc";
+      ctx.strokeStyle = colorOf(n);
+      ctx.fillStyle = colorOf(n);
       ctx.lineWidth = 2;
       if (n === "asekf") {
         ctx.globalAlpha = 0.5;
@@ -404,7 +398,7 @@
     ctx.save();
     ctx.translate(X(p[0]), Y(p[1]));
     ctx.rotate(-angle);
-    ctx.strokeStyle = COLORS.asekf;
+    ctx.strokeStyle = colorOf("asekf");
     ctx.lineWidth = 1.5;
     ctx.beginPath();
     ctx.ellipse(0, 0, Math.max(1, 3 * Math.sqrt(l1) * scale), Math.max(1, 3 * Math.sqrt(l2) * scale), 0, 0, 2 * Math.PI);
