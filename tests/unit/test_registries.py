@@ -72,8 +72,11 @@ def test_every_command_source_is_labelled_and_the_task_drivers_are_flagged() -> 
     assert set(TASK_DRIVERS) == {"pursuit", "move_and_wait"}
 
 
-def test_every_delay_model_is_registered_under_its_name() -> None:
-    assert all(m.name == n for n, m in DELAY_MODELS.items())
+def test_every_delay_model_is_registered_under_its_name_with_a_label_and_a_colour() -> None:
+    for n, m in DELAY_MODELS.items():
+        assert m.name == n and m.label
+        assert len(m.colour) == 3 and all(0 <= c <= 255 for c in m.colour)
+    assert len({m.colour for m in DELAY_MODELS.values()}) == len(DELAY_MODELS)
 
 
 @pytest.mark.parametrize(

@@ -23,6 +23,9 @@ class DelayModel(ABC):
     """A distribution of one-way delays, in seconds."""
 
     name: ClassVar[str]
+    #: How a table or a figure names the model, and its colour there (r, g, b, 0 to 255).
+    label: ClassVar[str]
+    colour: ClassVar[tuple[int, int, int]]
 
     @abstractmethod
     def sample(self, rng: np.random.Generator) -> float:
@@ -64,6 +67,8 @@ class ConstantDelay(DelayModel):
 
     delay_s: float
     name: ClassVar[str] = "constant"
+    label: ClassVar[str] = "constant"
+    colour: ClassVar[tuple[int, int, int]] = (120, 120, 120)
 
     def sample(self, rng: np.random.Generator) -> float:
         return self.delay_s
@@ -101,6 +106,8 @@ class GammaDelay(_ByMoments):
     """Gamma-distributed delay given by its mean and standard deviation (s)."""
 
     name: ClassVar[str] = "gamma"
+    label: ClassVar[str] = "gamma"
+    colour: ClassVar[tuple[int, int, int]] = (60, 130, 240)
 
     @property
     def shape(self) -> float:
@@ -129,6 +136,8 @@ class GaussianDelay(_ByMoments):
     """
 
     name: ClassVar[str] = "gaussian"
+    label: ClassVar[str] = "Gaussian (truncated at 0)"
+    colour: ClassVar[tuple[int, int, int]] = (240, 170, 30)
 
     def sample(self, rng: np.random.Generator) -> float:
         if self.std == 0.0:
@@ -163,6 +172,8 @@ class UniformDelay(DelayModel):
     low: float
     high: float
     name: ClassVar[str] = "uniform"
+    label: ClassVar[str] = "uniform"
+    colour: ClassVar[tuple[int, int, int]] = (40, 200, 80)
 
     def sample(self, rng: np.random.Generator) -> float:
         return float(rng.uniform(self.low, self.high))
@@ -187,6 +198,8 @@ class LognormalDelay(_ByMoments):
     """Log-normal delay given by its mean and standard deviation (s)."""
 
     name: ClassVar[str] = "lognormal"
+    label: ClassVar[str] = "log-normal"
+    colour: ClassVar[tuple[int, int, int]] = (150, 90, 230)
 
     @property
     def sigma(self) -> float:
@@ -215,6 +228,8 @@ class ParetoDelay(_ByMoments):
     """
 
     name: ClassVar[str] = "pareto"
+    label: ClassVar[str] = "Pareto (heavy tail)"
+    colour: ClassVar[tuple[int, int, int]] = (230, 70, 60)
 
     @property
     def alpha(self) -> float:
@@ -245,6 +260,8 @@ class TraceDelay(DelayModel):
     """
 
     name: ClassVar[str] = "trace"
+    label: ClassVar[str] = "recorded trace"
+    colour: ClassVar[tuple[int, int, int]] = (0, 180, 180)
 
     def __init__(self, delays_s: np.ndarray, mode: str = "loop") -> None:
         d = np.asarray(delays_s, dtype=float).reshape(-1)
@@ -308,7 +325,9 @@ MAX_DELAY_S = 3600.0
 #: Ways a trace is replayed.
 TRACE_MODES = ("loop", "sample")
 
-#: Registry of delay models by their configuration name.
+#: Registry of delay models by their configuration name: each entry is its
+#: class (the factory, through :func:`make_delay`), which carries its ``label``
+#: and ``colour``.
 DELAY_MODELS: dict[str, type[DelayModel]] = {
     m.name: m
     for m in (
