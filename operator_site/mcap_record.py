@@ -64,7 +64,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import IO, Any, TypedDict
+from typing import IO, TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -76,6 +76,9 @@ from tp_common.children import die_with_parent, end_after_parent
 from tp_common.cpu import unpin_child
 from tp_common.ros2 import messages as m
 from tp_common.wire import CameraFrame, CmdVel, Pose
+
+if TYPE_CHECKING:
+    from operator_site.foxglove_feed import FoxgloveFeed
 
 log = logging.getLogger("tp-operator")
 
@@ -216,6 +219,45 @@ class RecordQueue:
         self._put((CAMERA_TOPIC, arrived_ns, frame.stamp_ns, frame.width, frame.height, frame.data))
 
 
+def topic_types(estimators: Sequence[str]) -> dict[str, str]:
+    """Each topic of a run with ``estimators`` and its ROS 2 message type."""
+    return {
+        TRUTH_TOPIC: m.POSE_STAMPED,
+        POSE_TOPIC: m.POSE_STAMPED,
+        **{estimate_topic(n): m.POSE_WITH_COVARIANCE_STAMPED for n in estimators},
+        CMD_VEL_TOPIC: m.TWIST_STAMPED,
+        CAMERA_TOPIC: m.IMAGE,
+    }
+
+
+def channel_metadata(msgtype: str) -> dict[str, str]:
+    """A channel's metadata as Jazzy's rosbag2 records it: the QoS its topic is
+    replayed with, and the type's RIHS01 hash."""
+    return {"offered_qos_profiles": OFFERED_QOS_PROFILES, "topic_type_hash": m.type_hash(msgtype)}
+
+
+def encode_item(item: Item, frames: Frames) -> bytes:
+    """A queued item as the CDR of its ROS 2 message (one place for the file and the
+    live feed). Raises ValueError or KeyError if no message can hold it."""
+    topic, _log_ns, stamp_ns, *rest = item
+    f = frames
+    if topic in (TRUTH_TOPIC, POSE_TOPIC):
+        x, y, yaw = rest
+        return m.encode(m.pose_stamped(stamp_ns, f.world, x, y, yaw), m.POSE_STAMPED)
+    if topic == CMD_VEL_TOPIC:
+        v, w = rest
+        return m.encode(m.twist_stamped(stamp_ns, f.base, v, w), m.TWIST_STAMPED)
+    if topic == CAMERA_TOPIC:
+        width, height, data = rest
+        rgb = np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
+        return m.encode(m.image(stamp_ns, f.camera, rgb), m.IMAGE)
+    if not topic.startswith(ESTIMATE_TOPIC_PREFIX):
+        raise KeyError(topic)
+    x, y, yaw, P = rest
+    msg = m.pose_with_covariance_stamped(stamp_ns, f.world, x, y, yaw, P)
+    return m.encode(msg, m.POSE_WITH_COVARIANCE_STAMPED)
+
+
 class McapFile:
     """Writes queued items to a new MCAP file as ROS 2 messages (one thread; no I/O but the
     file's).
@@ -235,13 +277,7 @@ class McapFile:
             self._stream, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.LZ4
         )
         self._writer.start(profile="ros2", library="telepresence-delay tp-operator")
-        topics = {
-            TRUTH_TOPIC: m.POSE_STAMPED,
-            POSE_TOPIC: m.POSE_STAMPED,
-            **{estimate_topic(n): m.POSE_WITH_COVARIANCE_STAMPED for n in estimators},
-            CMD_VEL_TOPIC: m.TWIST_STAMPED,
-            CAMERA_TOPIC: m.IMAGE,
-        }
+        topics = topic_types(estimators)
         schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         for topic, msgtype in topics.items():
@@ -250,13 +286,7 @@ class McapFile:
                     msgtype, "ros2msg", m.msgdef(msgtype).encode()
                 )
             self._channels[topic] = self._writer.register_channel(
-                topic,
-                "cdr",
-                schemas[msgtype],
-                {
-                    "offered_qos_profiles": OFFERED_QOS_PROFILES,
-                    "topic_type_hash": m.type_hash(msgtype),
-                },
+                topic, "cdr", schemas[msgtype], channel_metadata(msgtype)
             )
         # rosbag2 reads the distribution from this record (mcap_storage.cpp); the types'
         # definitions and hashes are Jazzy's.
@@ -266,39 +296,30 @@ class McapFile:
         self.written = dict.fromkeys(topics, 0)
         self.dropped_bad = 0
 
-    def _encode(self, item: Item) -> bytes:
-        topic, _log_ns, stamp_ns, *rest = item
-        f = self._frames
-        if topic in (TRUTH_TOPIC, POSE_TOPIC):
-            x, y, yaw = rest
-            return m.encode(m.pose_stamped(stamp_ns, f.world, x, y, yaw), m.POSE_STAMPED)
-        if topic == CMD_VEL_TOPIC:
-            v, w = rest
-            return m.encode(m.twist_stamped(stamp_ns, f.base, v, w), m.TWIST_STAMPED)
-        if topic == CAMERA_TOPIC:
-            width, height, data = rest
-            rgb = np.frombuffer(data, dtype=np.uint8).reshape(height, width, 3)
-            return m.encode(m.image(stamp_ns, f.camera, rgb), m.IMAGE)
-        x, y, yaw, P = rest
-        msg = m.pose_with_covariance_stamped(stamp_ns, f.world, x, y, yaw, P)
-        return m.encode(msg, m.POSE_WITH_COVARIANCE_STAMPED)
-
     def write(self, items: Sequence[Item]) -> None:
         """Write ``items`` (a message each); one no message can hold is dropped and counted.
 
         Raises OSError when the file cannot be written.
         """
         for item in items:
-            topic, log_ns, stamp_ns = item[0], item[1], item[2]
-            try:
-                data = self._encode(item)
-            except (ValueError, KeyError) as exc:  # a stamp past 2038; an unknown topic
-                self.dropped_bad += 1
-                log.warning("run.mcap: a %s message not written: %s", topic, exc)
-                continue
-            seq = self.written[topic]
-            self._writer.add_message(self._channels[topic], log_ns, data, stamp_ns, seq)
-            self.written[topic] = seq + 1
+            data = self.encode(item)
+            if data is not None:
+                self.add(item[0], item[1], item[2], data)
+
+    def encode(self, item: Item) -> bytes | None:
+        """``item`` as its message's CDR; None (counted) if no message can hold it."""
+        try:
+            return encode_item(item, self._frames)
+        except (ValueError, KeyError) as exc:  # a stamp past 2038; an unknown topic
+            self.dropped_bad += 1
+            log.warning("run.mcap: a %s message not written: %s", item[0], exc)
+            return None
+
+    def add(self, topic: str, log_ns: int, stamp_ns: int, data: bytes) -> None:
+        """Write one encoded message. Raises OSError when the file cannot be written."""
+        seq = self.written[topic]
+        self._writer.add_message(self._channels[topic], log_ns, data, stamp_ns, seq)
+        self.written[topic] = seq + 1
 
     def flush(self) -> None:
         """Close the chunk and put what is written on disk (a killed run keeps it)."""
@@ -333,7 +354,7 @@ class McapRecord:
 
     def __init__(
         self,
-        path: Path,
+        path: Path | None,
         conn: Connection,
         proc: subprocess.Popen[bytes],
         pose_period_s: float,
@@ -348,6 +369,10 @@ class McapRecord:
         self.command, self.camera = q.command, q.camera
         self._failed = ""
         self._summary: McapSummary | None = None
+        #: The live feed's port (0 if none), why it is not served, what it sent by topic.
+        self.feed_port = 0
+        self.feed_error = ""
+        self.feed_sent: dict[str, int] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._send, name="mcap-sender", daemon=True)
         self._thread.start()
@@ -360,16 +385,21 @@ class McapRecord:
     @classmethod
     def open(
         cls,
-        path: Path,
+        path: Path | None,
         estimators: Sequence[str],
         frames: Frames,
         *,
         pose_period_s: float,
         flush_period_s: float,
         timeout_s: float = CHILD_START_TIMEOUT_S,
+        feed: tuple[str, int] | None = None,
     ) -> McapRecord | None:
         """Start the writer and wait for it to have created ``path``; None (with one error
-        logged) if it could not: a run is not given up for its recording."""
+        logged) if it could not: a run is not given up for its recording.
+
+        ``feed``: also serve the messages live on Foxglove's WebSocket protocol at this
+        (host, port) (:mod:`operator_site.foxglove_feed`); ``path`` None: the feed
+        alone, no file."""
         # A fresh interpreter over a private socket pair, as the renderer: nothing of the
         # operator's threads and sessions is inherited.
         mine, theirs = socket.socketpair()
@@ -383,12 +413,12 @@ class McapRecord:
         conn = Connection(mine.detach())
         error = ""
         try:
-            conn.send((str(path), list(estimators), frames, flush_period_s))
+            conn.send((str(path or ""), list(estimators), frames, flush_period_s, feed))
             if not conn.poll(timeout_s):
                 error = f"the writer did not start within {timeout_s:.0f} s"
             else:
                 reply = conn.recv()
-                error = "" if reply == ("ready",) else str(reply[1])
+                error = "" if reply[0] == "ready" else str(reply[1])
         except (OSError, EOFError) as exc:
             error = f"the writer process ended ({type(exc).__name__})"
         if error:
@@ -396,7 +426,11 @@ class McapRecord:
             conn.close()
             _end(proc)
             return None
-        return cls(path, conn, proc, pose_period_s)
+        record = cls(path, conn, proc, pose_period_s)
+        record.feed_port, record.feed_error = reply[1], reply[2]
+        if record.feed_error:
+            log.error("foxglove feed: not served (%s); the run goes on", record.feed_error)
+        return record
 
     def _send(self) -> None:
         queue, conn = self._queue, self._conn
@@ -428,7 +462,7 @@ class McapRecord:
         dropped_bad, error = 0, self._failed
         try:
             if not error and self._conn.poll(timeout_s):
-                _, written, dropped_bad, error = self._conn.recv()
+                _, written, dropped_bad, error, self.feed_sent = self._conn.recv()
             elif not error:
                 error = f"the writer did not finish within {timeout_s:.0f} s"
         except (OSError, EOFError) as exc:
@@ -476,15 +510,16 @@ def serve(conn: Connection) -> None:
     # Not held to the CPU a pinned operator keeps to: it takes whichever is free.
     unpin_child()
     try:
-        path, estimators, frames, flush_period_s = conn.recv()
+        path, estimators, frames, flush_period_s, feed_at = conn.recv()
     except EOFError:
         return
     try:
-        f = McapFile(Path(path), estimators, frames)
+        f = McapFile(Path(path), estimators, frames) if path else _NoFile(frames)
     except OSError as exc:
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ready",))
+    feed, feed_error = _open_feed(feed_at, estimators)
+    conn.send(("ready", feed.port if feed is not None else 0, feed_error))
     error = ""
     next_flush = time.monotonic() + flush_period_s
     while True:
@@ -498,19 +533,71 @@ def serve(conn: Connection) -> None:
                 if not error:
                     f.finish()
                 break
-            if not error:
-                f.write(batch)
-                if time.monotonic() >= next_flush:
+            if not error or feed is not None:
+                _write(f, feed, batch, error)
+                if not error and time.monotonic() >= next_flush:
                     next_flush = time.monotonic() + flush_period_s
                     f.flush()
         except OSError as exc:  # a full disk: keep reading (the sender never blocks)
             error = f"{type(exc).__name__}: {exc}"
             log.error("run.mcap: recording stopped (%s); the run goes on", error)
             f.abandon()
+    if feed is not None:
+        feed.close()
     try:
-        conn.send(("done", f.written, f.dropped_bad, error))
+        conn.send(("done", f.written, f.dropped_bad, error, feed.sent if feed else {}))
     except OSError:
         pass
+
+
+class _NoFile(McapFile):
+    """The writer with no file (the live feed alone): it encodes, and keeps nothing."""
+
+    def __init__(self, frames: Frames) -> None:  # no file to open
+        self._frames = frames
+        self.written: dict[str, int] = {}
+        self.dropped_bad = 0
+
+    def add(self, topic: str, log_ns: int, stamp_ns: int, data: bytes) -> None:
+        pass
+
+    def flush(self) -> None:
+        pass
+
+    def finish(self) -> None:
+        pass
+
+    def abandon(self) -> None:
+        pass
+
+
+def _open_feed(
+    feed_at: tuple[str, int] | None, estimators: Sequence[str]
+) -> tuple[FoxgloveFeed | None, str]:
+    """The live feed at ``feed_at`` (host, port), or None and why not."""
+    if feed_at is None:
+        return None, ""
+    from operator_site.foxglove_feed import FoxgloveFeed  # its Rust server only when asked
+
+    topics = topic_types(estimators)
+    try:
+        feed = FoxgloveFeed(*feed_at, topics, {t: channel_metadata(mt) for t, mt in topics.items()})
+    except Exception as exc:  # the SDK's errors: a port taken, an address not ours
+        return None, f"{type(exc).__name__}: {exc}"
+    return feed, ""
+
+
+def _write(f: McapFile, feed: FoxgloveFeed | None, batch: Sequence[Item], error: str) -> None:
+    """Encode each item of ``batch`` once; write it to the file (unless it failed
+    with ``error``) and send it to the feed."""
+    for item in batch:
+        data = f.encode(item)
+        if data is None:
+            continue
+        if not error:
+            f.add(item[0], item[1], item[2], data)
+        if feed is not None:
+            feed.add(item[0], item[1], data)
 
 
 @dataclass(frozen=True)

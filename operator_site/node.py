@@ -62,7 +62,7 @@ from operator_site.views import Views
 from operator_site.web_viewer import WebViewer
 from tp_common import jsonio
 from tp_common.cli import StopFlag
-from tp_common.config import RunConfig
+from tp_common.config import RunConfig, split_bind
 from tp_common.session import open_session
 from tp_common.timing import RateLoop
 from tp_common.tomlfile import config_text
@@ -450,15 +450,19 @@ def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str | WebViewer = "none") -
         guard = RunGuard(run_dir)
         (run_dir / CONFIG_NAME).write_text(config_text(cfg))
         display = Display(run_dir / "operator.rrd", cfg.robot, cfg.remote.room, viewer)
-        if op.record.mcap:
+        if op.record.mcap or op.foxglove.enabled:
             ros2 = cfg.ros2
             record = McapRecord.open(
-                run_dir / MCAP_FILE_NAME,
+                run_dir / MCAP_FILE_NAME if op.record.mcap else None,
                 loop.track_names,
                 Frames(ros2.world_frame, ros2.base_frame, ros2.camera_frame),
                 pose_period_s=1.0 / op.display_rate_hz,
                 flush_period_s=op.record.mcap_flush_period_s,
+                feed=split_bind(op.foxglove.bind) if op.foxglove.enabled else None,
             )
+            if record is not None and record.feed_port:
+                host = split_bind(op.foxglove.bind)[0]
+                print(f"tp-operator: foxglove feed at ws://{host}:{record.feed_port}", flush=True)
         if display.viewer_url:
             print(f"tp-operator: web viewer at {display.viewer_url}", flush=True)
             if console is not None:
@@ -629,7 +633,15 @@ def _finish(loop: OperatorLoop, station: _Station, ended: str) -> RunResult:
     summary = _summary(loop, station, ev, ended)
     record = station.record
     if record is not None:
-        summary["mcap"] = record.close()
+        mcap = record.close()
+        if loop.cfg.operator.record.mcap:
+            summary["mcap"] = mcap
+        if loop.cfg.operator.foxglove.enabled:
+            summary["foxglove"] = {
+                "port": record.feed_port,
+                "sent": record.feed_sent,
+                "error": record.feed_error,
+            }
     metrics_path = station.run_dir / METRICS_NAME
     jsonio.write_atomic(metrics_path, summary)
     return RunResult(

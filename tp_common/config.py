@@ -669,6 +669,22 @@ class RecordConfig:
 
 
 @dataclass(frozen=True)
+class FoxgloveConfig:
+    """A live Foxglove feed of what run.mcap records (``[operator.foxglove]``,
+    ``operator_site/foxglove_feed.py``)."""
+
+    enabled: bool = False
+    #: Where its WebSocket server listens: ``HOST:PORT`` (port 0: a free one).
+    bind: str = "127.0.0.1:8765"
+
+    def validate(self) -> None:
+        try:
+            split_bind(self.bind)
+        except ValueError as exc:
+            raise _FieldError("bind", str(exc)) from None
+
+
+@dataclass(frozen=True)
 class OperatorConfig:
     """The operator site: command rate, command source, display, faults, outputs."""
 
@@ -684,6 +700,8 @@ class OperatorConfig:
     wait_for_robot_s: float
     settle_s: float
     feedback_timeout_s: float
+    #: A command source the operator registers (``operator_site/sources.py``): the
+    #: loader holds no list of them, the operator checks the name at its start.
     source: str
     raster: RasterConfig
     waypoints: WaypointsConfig
@@ -694,14 +712,13 @@ class OperatorConfig:
     #: ``[ros2] operator_domain_id``.
     interface: str = "native"
     record: RecordConfig = dataclasses.field(default_factory=RecordConfig)
+    foxglove: FoxgloveConfig = dataclasses.field(default_factory=FoxgloveConfig)
 
     def validate(self) -> None:
         if self.interface not in INTERFACES:
             raise _FieldError("interface", f"must be one of {', '.join(INTERFACES)}")
         _positive(self, "rate_hz", "command_rate_hz", "display_rate_hz", "wait_for_robot_s",
                   "feedback_timeout_s")  # fmt: skip
-    #: A command source the operator registers (``operator_site/sources.py``): the
-    #: loader holds no list of them, the operator checks the name at its start.
         _at_most(self, MAX_RATE_HZ, "rate_hz")
         _non_negative(self, "settle_s", "view_rate_hz", "view_error_rate_hz", "fuse_interval_s")
         if self.command_rate_hz > self.rate_hz:
@@ -782,6 +799,8 @@ HORIZON_QUANTILE = 0.999
 class EstimatorConfig:
     """Which estimators run, their noise settings, horizon and gate."""
 
+    #: Estimators the operator registers (``operator_site/estimators.py``): the
+    #: loader holds no list of them, the operator checks the names at its start.
     run: tuple[str, ...]
     horizon_steps: int
     gate_chi2: float
@@ -799,8 +818,6 @@ class EstimatorConfig:
     p0_xy_m2: float
     p0_yaw_rad2: float
     dynamics: DynamicsConfig
-    #: Estimators the operator registers (``operator_site/estimators.py``): the
-    #: loader holds no list of them, the operator checks the names at its start.
     #: A calibration file (``tp-calibrate``) whose ``[estimator]`` tables are merged
     #: over this section by the loader; "" for none. After loading, the resolved
     #: absolute path of the file that was merged.
@@ -978,7 +995,7 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 MAX_ARRAY_ITEMS = 1000
 
 
-def _convert(value: Any, hint: Any, key: str) -> Any:
+def convert(value: Any, hint: Any, key: str) -> Any:
     """Check ``value`` against the type ``hint``; return it in the field's type."""
     origin = typing.get_origin(hint)
     if dataclasses.is_dataclass(hint):
@@ -1009,7 +1026,7 @@ def _convert(value: Any, hint: Any, key: str) -> Any:
             raise ConfigError(key, value, "must be an array")
         if len(value) > MAX_ARRAY_ITEMS:
             raise ConfigError(key, f"{len(value)} items", f"at most {MAX_ARRAY_ITEMS}")
-        return tuple(_convert(v, item_hint, f"{key}[{i}]") for i, v in enumerate(value))
+        return tuple(convert(v, item_hint, f"{key}[{i}]") for i, v in enumerate(value))
     raise TypeError(f"unsupported config field type {hint!r} at {key}")  # a bug, not input
 
 
@@ -1026,7 +1043,7 @@ def _build(cls: Any, table: dict[str, Any], path: str) -> Any:
             if name in optional:
                 continue
             raise ConfigError(f"{path}.{name}", None, "missing key")
-        kwargs[name] = _convert(table[name], hints[name], f"{path}.{name}")
+        kwargs[name] = convert(table[name], hints[name], f"{path}.{name}")
     obj = cls(**kwargs)
     validate = getattr(obj, "validate", None)
     if validate is not None:
@@ -1163,26 +1180,7 @@ def parse_config(
     raw = _merge(default, user)
     _steps_to_seconds(raw)
     _merge_calibration(raw, base_dir)
-    return with_task_room(_build_run(raw))
-
-
-def with_task_room(cfg: RunConfig) -> RunConfig:
-    """``cfg`` with the obstacles of its task file (``[operator.task] file``)
-    added to the room, so that every process of a run (the robot, the operator,
-    the offline lab) has the same room. Boxes whose name is in the room already
-    are not added again (a configuration written out and read back is the same)."""
-    if not cfg.operator.task.file:
-        return cfg
-    from tp_common.task import read_task  # the task module builds on this one
-
-    task = read_task(Path(cfg.operator.task.file))
-    room = cfg.remote.room
-    names = {b.name for b in room.boxes}
-    extra = tuple(b for b in task.boxes if b.name not in names)
-    if not extra:
-        return cfg
-    room = dataclasses.replace(room, boxes=room.boxes + extra)
-    return dataclasses.replace(cfg, remote=dataclasses.replace(cfg.remote, room=room))
+    return _build_run(raw)
 
 
 def _build_run(raw: dict[str, Any]) -> RunConfig:
@@ -1196,7 +1194,7 @@ def _build_run(raw: dict[str, Any]) -> RunConfig:
             if f.default_factory is not dataclasses.MISSING:
                 continue
             raise ConfigError(f.name, None, "missing section")
-        kwargs[f.name] = _convert(raw[f.name], hints[f.name], f.name)
+        kwargs[f.name] = convert(raw[f.name], hints[f.name], f.name)
     cfg = RunConfig(**kwargs)
     _check_run(cfg)
     return cfg
@@ -1336,12 +1334,12 @@ __all__ = [
     "as_table",
     "check_horizon",
     "check_operator_start",
+    "convert",
     "default_config_path",
     "load_config",
     "parse_config",
     "read_toml",
     "split_bind",
     "with_channel_update",
-    "with_task_room",
     "with_zenoh_overrides",
 ]
