@@ -72,6 +72,7 @@ from tp_common.cli import EXIT_USAGE
 from tp_common.config import ConfigError, PlantConfig, RobotConfig, RunConfig, load_config
 from tp_common.files import FileError, check_writable_dir
 from tp_common.model.drive import DriveLimiter
+from tp_common.task import with_task_room
 
 if TYPE_CHECKING:
     from remote_site.sim import RobotSim
@@ -545,7 +546,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"tp-calibrate: {out} exists (use --force to overwrite)", file=sys.stderr)
         return EXIT_USAGE
     try:
-        cfg = load_config(args.config)
+        cfg = with_task_room(load_config(args.config))
         # Checked before the minutes of calibrating, not after them.
         try:
             check_writable_dir(out.parent)

@@ -58,6 +58,7 @@ from remote_site.odometry import Odometer
 from remote_site.safety import CommandGate
 from tp_common.cli import EXIT_USAGE
 from tp_common.config import ConfigError, RobotConfig, RunConfig, load_config
+from tp_common.task import with_task_room
 from tp_common.wire import BadMessages, CmdVel
 
 if TYPE_CHECKING:
@@ -569,7 +570,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("tp-umbmark: --runs must be >= 1 and --side-m > 0", file=sys.stderr)
         return EXIT_USAGE
     try:
-        cfg = load_config(args.config)
+        cfg = with_task_room(load_config(args.config))
     except ConfigError as exc:
         print(f"tp-umbmark: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -29,6 +29,7 @@ from tp_common.config import (
 from tp_common.cpu import CpuError, pin, short_slices
 from tp_common.files import MAX_CONFIG_BYTES, FileError, read_bytes
 from tp_common.session import SessionError, SessionStoppedError, SessionTimeoutError, stop_waiting
+from tp_common.task import with_task_room
 
 #: Exit status for bad configuration or arguments (as argparse uses).
 EXIT_USAGE = 2
@@ -107,7 +108,7 @@ def load_run_config(args: argparse.Namespace) -> RunConfig:
     ConfigError
         Naming the bad key (or flag) and its value.
     """
-    cfg = with_zenoh_overrides(load_config(args.config), zenoh_overrides(args))
+    cfg = with_zenoh_overrides(with_task_room(load_config(args.config)), zenoh_overrides(args))
     if cfg.zenoh.config_file:
         # Zenoh reads the file whole, unbounded, once the session opens: checked
         # here, so that a launcher refuses it before it starts anything.

@@ -996,7 +996,10 @@ MAX_ARRAY_ITEMS = 1000
 
 
 def convert(value: Any, hint: Any, key: str) -> Any:
-    """Check ``value`` against the type ``hint``; return it in the field's type."""
+    """Check ``value`` against the type ``hint``; return it in the field's type
+    (a dataclass from its table, checked with its ``validate``); ``key`` names it
+    in the :class:`ConfigError` of a bad value. Files that sections name and
+    that are read with their own rules (a task file) are built with it, too."""
     origin = typing.get_origin(hint)
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
@@ -1170,7 +1173,9 @@ def parse_config(
     """Merge a user's TOML table over the defaults and build a :class:`RunConfig`.
 
     ``base_dir`` is where a relative ``[estimator] calibration`` path is taken
-    from (default: the working directory).
+    from (default: the working directory). The obstacles of ``[operator.task]
+    file`` are not in the room yet: :func:`tp_common.task.with_task_room` adds
+    them (the task module builds on this one, not the other way round).
     """
     if default is None:
         default = read_toml(default_config_path(), "default.toml")
@@ -1280,7 +1285,8 @@ def with_channel_update(cfg: RunConfig, table: dict[str, Any]) -> RunConfig:
 
 
 def load_config(path: str | Path | None = None) -> RunConfig:
-    """Load the default run, with the user's file at ``path`` merged over it."""
+    """Load the default run, with the user's file at ``path`` merged over it
+    (the task's obstacles not added: :func:`tp_common.task.with_task_room`)."""
     user = read_toml(path, "--config") if path is not None else {}
     return parse_config(user, base_dir=Path(path).resolve().parent if path is not None else None)
 

@@ -44,6 +44,7 @@ of each sample.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
@@ -60,9 +61,11 @@ from tp_common.config import (
     ConfigError,
     RobotConfig,
     RoomConfig,
-    _convert,
+    RunConfig,
+    convert,
     read_toml,
 )
+from tp_common.model.people import ScriptedPath
 
 #: A robot slower than this (m/s, a tenth of its top speed) and turning slower
 #: than :data:`REST_YAW_RATE_RADPS` is at rest: a driver who stops waits
@@ -154,7 +157,7 @@ def read_task(path: Path) -> Task:
         raise ConfigError("boxes", boxes_raw, f"must be an array of tables (in {path})")
     if len(boxes_raw) > MAX_ARRAY_ITEMS:
         raise ConfigError("boxes", f"{len(boxes_raw)} items", f"at most {MAX_ARRAY_ITEMS}")
-    boxes = tuple(_convert(b, BoxConfig, f"boxes[{i}]") for i, b in enumerate(boxes_raw))
+    boxes = tuple(convert(b, BoxConfig, f"boxes[{i}]") for i, b in enumerate(boxes_raw))
     return Task(
         name=str(t.get("name", path.stem)),
         description=str(t.get("description", "")),
@@ -248,8 +251,6 @@ def contacts(
     """For each obstacle of the room (box, wall, person) that the footprint at
     ``poses`` (k, 3) ever touches, the samples (k,) at which it does; people are
     where their scripts put them at ``sim_t_s`` (k,) (s)."""
-    from tp_common.model.people import ScriptedPath
-
     c, yaw = poses[:, :2], poses[:, 2]
     half = (0.5 * robot.base_length_m, 0.5 * robot.base_width_m)
     out: dict[str, np.ndarray] = {}
@@ -294,8 +295,6 @@ class RoomContact:
     """
 
     def __init__(self, room: RoomConfig, robot: RobotConfig) -> None:
-        from tp_common.model.people import ScriptedPath
-
         self._half = (0.5 * robot.base_length_m, 0.5 * robot.base_width_m)
         #: The footprint's circumscribed radius (m): the broad phase.
         self._reach = math.hypot(*self._half)
@@ -433,6 +432,33 @@ def task_metrics(
     }
 
 
+def with_task_room(cfg: RunConfig) -> RunConfig:
+    """``cfg`` with the obstacles of its task file (``[operator.task] file``)
+    added to the room, so that every process of a run (the robot, the operator,
+    the offline lab) has the same room. Boxes whose name is in the room already
+    are not added again (a configuration written out and read back is the same).
+
+    The loader's callers apply it (:func:`tp_common.cli.load_run_config`, the
+    lab, the calibration tools): the loader cannot read a task file without
+    importing this module, which builds on it.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``operator.task.file`` when the file is missing or bad.
+    """
+    if not cfg.operator.task.file:
+        return cfg
+    task = read_task(Path(cfg.operator.task.file))
+    room = cfg.remote.room
+    names = {b.name for b in room.boxes}
+    extra = tuple(b for b in task.boxes if b.name not in names)
+    if not extra:
+        return cfg
+    room = dataclasses.replace(room, boxes=room.boxes + extra)
+    return dataclasses.replace(cfg, remote=dataclasses.replace(cfg.remote, room=room))
+
+
 __all__ = [
     "CONTACT_SKIN_M",
     "REST_SPEED_MPS",
@@ -444,4 +470,5 @@ __all__ = [
     "distance_to_polyline",
     "read_task",
     "task_metrics",
+    "with_task_room",
 ]

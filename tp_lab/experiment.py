@@ -66,7 +66,7 @@ from tp_common.config import (
 from tp_common.files import FileError, check_writable_dir
 from tp_common.model.plant import Plant
 from tp_common.session import free_port
-from tp_common.task import TASK_METRICS
+from tp_common.task import TASK_METRICS, with_task_room
 from tp_common.trajectory import Trajectory, TrajectoryError, read_trajectory, write_trajectory
 from tp_lab.offline import (
     applied_commands,
@@ -173,8 +173,8 @@ def _parse_scenarios(
     sweep key; a relative ``[base.estimator] calibration`` is taken from
     ``base_dir``, the experiment file's directory."""
     try:
-        base_table = as_table(parse_config(_table(raw.get("base", {}), "base"),
-                                           base_dir=base_dir))  # fmt: skip
+        base = parse_config(_table(raw.get("base", {}), "base"), base_dir=base_dir)
+        base_table = as_table(with_task_room(base))
     except ConfigError as exc:
         key = exc.key if exc.key == "base" else f"base.{exc.key}"
         raise ConfigError(key, exc.value, exc.reason) from None
@@ -219,7 +219,7 @@ def _parse_scenarios(
                 # The config loader's own merge, twice: the base over the defaults,
                 # the scenario over the base (a delay table naming its model
                 # replaces the one below it whole, in both).
-                cfg = parse_config(over, default=base_table)
+                cfg = with_task_room(parse_config(over, default=base_table))
                 check_horizon(cfg)  # the offline estimators' horizon
             except ConfigError as exc:
                 check_names(cfg)  # the operator's registries: the loader has no lists

@@ -145,3 +145,28 @@ def test_the_operator_loop_loads_no_simulator() -> None:
 
 def test_the_reach_checker_follows_lazy_imports() -> None:
     assert "pybullet" in _reachable("tp_common.model.room")
+
+
+def test_the_config_loader_does_not_import_the_task_module() -> None:
+    """The task module builds on the loader (its boxes are config types) and adds
+    the task's room itself: the loader, even lazily, does not import it back."""
+    assert "tp_common.task" not in _reachable("tp_common.config")
+    assert "tp_common.config" in _reachable("tp_common.task")
+
+
+def test_no_module_imports_a_private_name_of_another() -> None:
+    bad = []
+    for package in PROJECT:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            tree = ast.parse(path.read_text(), str(path))
+            for node in ast.walk(tree):
+                if (
+                    isinstance(node, ast.ImportFrom)
+                    and node.module
+                    and node.level == 0
+                    and node.module.split(".")[0] in PROJECT
+                ):
+                    private = [a.name for a in node.names if a.name.startswith("_")]
+                    if private:
+                        bad.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {private}")
+    assert bad == []

@@ -17,6 +17,7 @@ from tp_common.config import (
     parse_config,
     with_channel_update,
 )
+from tp_common.task import with_task_room
 
 
 def test_user_file_names_only_what_differs(tmp_path: Path) -> None:
@@ -235,7 +236,7 @@ def test_files_the_config_names_are_read_bounded(tmp_path: Path) -> None:
              "channel.downlink.delay.trace_file"),
         ):  # fmt: skip
             with pytest.raises(ConfigError) as info:
-                parse_config(user)
+                with_task_room(parse_config(user))  # the loader, then the task's room
             assert (info.value.key, info.value.value) == (key, str(path)), (what, key)
             assert "\n" not in str(info.value), (what, key)
 

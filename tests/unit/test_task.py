@@ -21,7 +21,7 @@ from tp_common.config import (
     PersonConfig,
     parse_config,
 )
-from tp_common.task import Task, read_task, task_metrics
+from tp_common.task import Task, read_task, task_metrics, with_task_room
 
 CFG = parse_config({})
 ROBOT = CFG.robot
@@ -166,8 +166,8 @@ def test_the_shipped_tasks_read_and_their_obstacles_join_the_room() -> None:
     for f in sorted(Path("config/tasks").glob("*.toml")):
         task = read_task(f)
         assert len(task.waypoints) >= 1
-    cfg = parse_config({"operator": {"source": "move_and_wait",
-                                     "task": {"file": "config/tasks/course.toml"}}})  # fmt: skip
+    cfg = with_task_room(parse_config({"operator": {"source": "move_and_wait",
+                                     "task": {"file": "config/tasks/course.toml"}}}))  # fmt: skip
     names = [b.name for b in cfg.remote.room.boxes]
     assert "door_wall_west" in names and "table" in names
     # The course at rest at its start touches nothing.
