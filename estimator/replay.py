@@ -25,21 +25,42 @@ from estimator.ekf3 import Sym, full, sym
 
 class LazyCovariances:
     """The ring of the last ``_m`` ticks' posteriors both replays keep, with
-    covariances made exact only when asked for (:meth:`_cov_upto`).
+    covariances made exact only when asked for (:meth:`_cov_upto`), and the
+    one replay loop both run (:meth:`_replay_from`).
 
-    The replay keeps ``_xs``, ``_Ps`` and ``_us`` (state, covariance and command
-    of tick ``t`` at ``t % _m``), ``_valid`` (the newest tick whose covariance is
-    exact) and :meth:`_step` (one predict of a state and its covariance).
+    The replay keeps ``_xs``, ``_Ps``, ``_us`` and ``_meas`` (state, covariance,
+    command and measurements of tick ``t`` at ``t % _m``), ``_x0`` and ``_P0``
+    (the prior of tick 0), ``_tick`` (now), ``_valid`` (the newest tick whose
+    covariance is exact), and its model's steps: :meth:`_step` (one predict of a
+    state and its covariance), :meth:`_measure` (one update) and :meth:`_roll`
+    (the state alone through the ticks after the last measurement).
     """
 
     _m: int
+    _tick: int
     _valid: int
     _xs: list[Any]
     _Ps: list[Any]
     _us: list[Any]
+    _meas: list[list[Any]]
+    _x0: Any
+    _P0: Any
 
     def _step(self, x: Any, P: Any, u: Any) -> tuple[Any, Any]:
         raise NotImplementedError
+
+    def _measure(self, x: Any, P: Any, z: Any) -> tuple[Any, Any]:
+        raise NotImplementedError
+
+    def _roll(self, x: Any, t0: int) -> None:
+        """Roll the state alone from ``x`` (the posterior of tick ``t0 - 1``)
+        through ticks t0..now, storing each."""
+        raise NotImplementedError
+
+    def _newest_measured(self, t0: int) -> int:
+        """The newest tick in t0..now with a kept measurement (``t0 - 1``: none)."""
+        m = self._m
+        return max((t for t in range(t0, self._tick + 1) if self._meas[t % m]), default=t0 - 1)
 
     def _cov_upto(self, t: int) -> None:
         """Make the covariances of ticks up to ``t`` exact: each the predict of
@@ -51,6 +72,34 @@ class LazyCovariances:
             _, P = self._step(self._xs[prev], self._Ps[prev], self._us[prev])
             self._valid += 1
             self._Ps[self._valid % m] = P
+
+    def _replay_from(self, t0: int) -> None:
+        """Re-filter ticks t0..now with every measurement kept for them.
+
+        Only the ticks up to the newest one with a measurement need their
+        covariance (for their measurements); after it the replay rolls the state
+        alone, and those covariances are computed when asked for
+        (:meth:`_cov_upto`: the same steps, so the same numbers, as an eager
+        replay). A known-lag stream then costs one covariance step a tick
+        instead of one per tick of lag.
+        """
+        m = self._m
+        last = self._newest_measured(t0)
+        if t0 > 0:
+            self._cov_upto(t0 - 1)
+            prev = (t0 - 1) % m
+            x, P = self._step(self._xs[prev], self._Ps[prev], self._us[prev])
+        else:
+            x, P = self._x0, self._P0
+        for t in range(t0, last + 1):
+            s = t % m
+            if t > t0:
+                x, P = self._step(x, P, self._us[(t - 1) % m])
+            for z in self._meas[s]:
+                x, P = self._measure(x, P, z)
+            self._xs[s], self._Ps[s] = x, P
+        self._valid = last
+        self._roll(x, last + 1)
 
 
 class ReplayEkf(LazyCovariances, EstimatorBase):
@@ -171,30 +220,17 @@ class ReplayEkf(LazyCovariances, EstimatorBase):
             self._replay_from(earliest)
         return fused
 
-    def _replay_from(self, t0: int) -> None:
-        """Re-filter ticks t0..now with every measurement kept for them: with
-        covariances up to the newest tick that has a measurement, the state
-        alone after it (see the class notes)."""
-        m = self._m
+    def _measure(
+        self, x: tuple[float, float, float], P: Sym, z: tuple[float, float, float]
+    ) -> tuple[tuple[float, float, float], Sym]:
+        """One update (:func:`estimator.ekf3.update`) with this filter's ``R``."""
+        return ekf3.update(x, P, z, self._r)
+
+    def _newest_measured(self, t0: int) -> int:
         # Every kept measurement is of a tick still in the buffer (a slot's list
         # is emptied when the ring reuses it), and the one just kept is of t0 or
         # later, so this is the newest tick in t0..now with a measurement.
-        last = self._newest_meas
-        if t0 > 0:
-            self._cov_upto(t0 - 1)
-            prev = (t0 - 1) % m
-            x, P = self._step(self._xs[prev], self._Ps[prev], self._us[prev])
-        else:
-            x, P = self._x0, self._P0
-        for t in range(t0, last + 1):
-            s = t % m
-            if t > t0:
-                x, P = self._step(x, P, self._us[(t - 1) % m])
-            for z in self._meas[s]:
-                x, P = ekf3.update(x, P, z, self._r)
-            self._xs[s], self._Ps[s] = x, P
-        self._valid = last
-        self._roll(x, last + 1)
+        return self._newest_meas
 
     def _roll(self, x: tuple[float, float, float], t0: int) -> None:
         """Roll the state alone from ``x`` (the posterior of tick ``t0 - 1``)

@@ -143,32 +143,7 @@ class ReplayDynEkf(LazyCovariances, EstimatorBase):
             self._replay_from(earliest)
         return fused
 
-    def _replay_from(self, t0: int) -> None:
-        """Re-filter ticks t0..now with every measurement kept for them.
-
-        Only the ticks up to the newest one with a measurement need their
-        covariance (for their measurements); after it the replay rolls the state
-        alone, and those covariances are computed when asked for
-        (:meth:`_cov_upto`: the same steps, so the same numbers, as an eager
-        replay). A known-lag stream then costs one covariance step a tick
-        instead of one per lag: a fifth of the time.
-        """
-        m = self._m
-        last = max((t for t in range(t0, self._tick + 1) if self._meas[t % m]), default=t0 - 1)
-        if t0 > 0:
-            self._cov_upto(t0 - 1)
-            prev = (t0 - 1) % m
-            x, P = self._step(self._xs[prev], self._Ps[prev], self._us[prev])
-        else:
-            x, P = self._x0, self._P0
-        for t in range(t0, last + 1):
-            s = t % m
-            if t > t0:
-                x, P = self._step(x, P, self._us[(t - 1) % m])
-            for z in self._meas[s]:
-                x, P = self._measure(x, P, z)
-            self._xs[s], self._Ps[s] = x, P
-        self._valid = last
-        for t in range(last + 1, self._tick + 1):
-            x = self._mean_step(x, self._us[(t - 1) % m])
-            self._xs[t % m] = x
+    def _roll(self, x: np.ndarray, t0: int) -> None:
+        for t in range(t0, self._tick + 1):
+            x = self._mean_step(x, self._us[(t - 1) % self._m])
+            self._xs[t % self._m] = x
