@@ -72,6 +72,7 @@ from tp_lab.offline import (
     applied_commands,
     compensated_commands,
     late_measurements,
+    robot_gate,
     run_estimators,
     simulate_trajectory,
 )
@@ -367,9 +368,9 @@ def run_offline(
             wheelbase_scale=cfg.remote.wheelbase_scale,
         )
         up = uplink.delay.build()
-        applied, applied_seq = applied_commands(sent, dt, up, rng, uplink.loss.build())
+        applied, applied_seq = applied_commands(sent, dt, uplink, rng, robot_gate(cfg))
         truth = simulate_trajectory(applied, dt, rng, exp.slip_std, plant=plant)
-        arrivals = late_measurements(truth, delay, rng, noise, down.loss.build())
+        arrivals = late_measurements(truth, down, rng, noise)
         # Round-trip compensation as the live operator does it: the estimators
         # predict with each command as the robot will apply it, learnt from the
         # cmd_seq echoes of the measurements as they arrive.
@@ -378,7 +379,7 @@ def run_offline(
     else:
         traj = recorded
         dt = traj.dt_s
-        arrivals = late_measurements(traj, delay, rng, noise, down.loss.build())
+        arrivals = late_measurements(traj, down, rng, noise)
     ests = make_estimators(cfg.estimator, traj.truth[0], dt, delay.cdf, exp.estimators)
     tracks = run_estimators(ests, traj, arrivals)
     metrics, errors = {}, {}

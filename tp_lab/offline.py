@@ -4,23 +4,97 @@ delay model, and the estimators run over them tick by tick.
 Deterministic for a seed and much faster than real time. It uses the same delay
 models (:mod:`tp_common.model.delays`), the same motion model and estimators
 (:mod:`estimator`) and the same error metrics (:mod:`operator_site.metrics`) as a
-live run: nothing here is a second copy of them.
+live run: nothing here is a second copy of them. The link is the channel's own
+(:class:`~channel.link.Impairer` for loss, duplication, delay, FIFO or
+reordering and bandwidth, and the scheduler's release order), in simulated
+time, and the robot takes its commands through its own
+:class:`~remote_site.safety.CommandGate` (ordering, freshness, watchdog, the
+driver's limits).
+
+Time runs in ticks of ``dt_s``: a message sent in tick ``i`` is sent at ``i *
+dt_s``, and a copy the link delivers at time ``T`` is handed over in the tick
+nearest ``T`` (its first tick ``j`` with ``T <= (j + 1/2) * dt_s``), in the
+order the channel releases them.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
 import numpy as np
 
+from channel.link import Impairer, SimulatedLink
 from estimator import motion
 from estimator.base import Estimator
 from operator_site.roundtrip import CommandTimeline
-from tp_common.config import RobotConfig
+from remote_site.safety import CommandGate
+from tp_common.config import LinkConfig, RobotConfig, RunConfig, parse_config
 from tp_common.model.delays import DelayModel
 from tp_common.model.loss import LossModel
 from tp_common.model.plant import Plant
 from tp_common.trajectory import Trajectory
+from tp_common.wire import BadMessages, CmdVel, Pose, encode_cmd_vel, encode_pose
+
+log = logging.getLogger("tp-lab")
+
+#: Wall-clock time (ns) of tick 0 offline: any time serves, only differences count.
+START_NS = 1_000_000_000_000
+#: The session names of the offline robot and operator.
+ROBOT, OPERATOR = "robot-offline", "operator-offline"
+#: Sizes on the wire (bytes) of a pose and of a command: what the link is told
+#: (only bulk topics are held by a bandwidth cap, so these move nothing today).
+POSE_BYTES = len(encode_pose(Pose(0, START_NS, 0, 0.0, 0.0, 0.0, -1, None, ROBOT)))
+CMD_BYTES = len(encode_cmd_vel(CmdVel(0, START_NS, 0.0, 0.0, OPERATOR)))
+
+T = TypeVar("T")
+
+
+@functools.cache
+def _plain_link() -> LinkConfig:
+    # What a bare delay model means offline: independent delays, no duplicates,
+    # no cap (the paper's setting); loss as the caller gives it.
+    link = parse_config({}).channel.downlink
+    return dataclasses.replace(link, reorder=True, duplicate_prob=0.0, bandwidth_bytes_per_s=0.0)
+
+
+def simulated_link(
+    link: LinkConfig | DelayModel, rng: np.random.Generator, loss: LossModel | None = None
+) -> SimulatedLink[Any]:
+    """The channel's link in simulated time, drawing from ``rng``.
+
+    ``link`` is a direction's configuration (all of it is honoured: loss,
+    duplication, delay, reordering or FIFO, bandwidth), or a bare delay model:
+    a link with that delay, independent per message, no duplicates and no cap.
+    ``loss``, when given, is the loss model in place of the configuration's.
+    """
+    if isinstance(link, LinkConfig):
+        return SimulatedLink(Impairer(link, rng, loss=loss))
+    return SimulatedLink(Impairer(_plain_link(), rng, delay=link, loss=loss))
+
+
+def robot_gate(cfg: RunConfig) -> CommandGate:
+    """The robot's own command gate as the robot builds it from ``cfg``: the
+    driver's limits, the watchdog and the age check of ``[remote]``."""
+    return CommandGate(
+        cfg.robot,
+        cfg.remote.watchdog_timeout_s,
+        BadMessages(log),
+        cfg.remote.max_command_age_s,
+    )
+
+
+def deliveries_by_tick(link: SimulatedLink[T], dt_s: float, start: int = 0) -> Iterator[list[T]]:
+    """What ``link`` hands over in each tick from ``start`` on (forever), in release
+    order: a copy delivered at ``T`` in its tick nearest ``T``."""
+    t = start
+    while True:
+        yield [item for _, item in link.release((t + 0.5) * dt_s)]
+        t += 1
 
 
 @dataclass(frozen=True)
@@ -65,36 +139,36 @@ def simulate_trajectory(
 def applied_commands(
     sent: np.ndarray,
     dt_s: float,
-    delay: DelayModel,
+    link: LinkConfig,
     rng: np.random.Generator,
-    loss: LossModel | None = None,
+    gate: CommandGate,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The commands the robot applies, tick by tick, when ``sent`` (k, 2), one a
-    tick, cross an uplink with ``delay`` and ``loss``, and the index in ``sent``
-    (its ``seq``) of each (-1 before the first arrival).
+    tick (``seq`` = its index, stamped when sent), cross the uplink ``link`` and
+    reach ``gate`` (:func:`robot_gate`); and the ``seq`` each comes from (-1
+    before the first).
 
-    As the robot's command gate does, each tick applies the newest command (by
-    sequence) that has arrived; an older one arriving late is ignored; before
-    the first arrival the robot stands still.
+    Each tick offers the gate the commands arriving in it, then takes its
+    output: the newest command by ``seq`` (an older, late or duplicated copy is
+    refused), through the driver's limits, braking when none came for the
+    watchdog's timeout; before the first arrival the robot stands still.
     """
     k = len(sent)
-    rate = 1.0 / dt_s
-    arrivals: list[list[int]] = [[] for _ in range(k)]
+    dt_ns = dt_s * 1e9
+    up: SimulatedLink[CmdVel] = simulated_link(link, rng)
     for i in range(k):
-        if loss is not None and loss.lost(rng):
-            continue
-        a = i + round(delay.sample(rng) * rate)
-        if a < k:
-            arrivals[a].append(i)
-    out = np.zeros_like(np.asarray(sent, dtype=float))
+        stamp = START_NS + round(i * dt_ns)
+        up.send(i * dt_s, "cmd_vel", CMD_BYTES,
+                CmdVel(i, stamp, float(sent[i, 0]), float(sent[i, 1]), OPERATOR))  # fmt: skip
+    out = np.zeros((k, 2))
     seqs = np.full(k, -1, dtype=int)
-    newest = -1
-    for t in range(k):
-        if arrivals[t]:
-            newest = max(newest, *arrivals[t])
-        if newest >= 0:
-            out[t] = sent[newest]
-            seqs[t] = newest
+    for t, arrived in zip(range(k), deliveries_by_tick(up, dt_s), strict=False):
+        now_s, wall_ns = t * dt_s, START_NS + round(t * dt_ns)
+        for cmd in arrived:
+            gate.offer(cmd, now_s, wall_ns)
+        motor = gate.output(now_s, dt_s)
+        out[t] = motor.linear_mps, motor.angular_radps
+        seqs[t] = motor.cmd_seq
     return out, seqs
 
 
@@ -124,34 +198,35 @@ def compensated_commands(
 
 def late_measurements(
     traj: Trajectory,
-    delay: DelayModel,
+    link: LinkConfig | DelayModel,
     rng: np.random.Generator,
     noise_std: tuple[float, float, float] = (1.892e-3, 1.892e-3, 1e-3),
     loss: LossModel | None = None,
 ) -> list[list[Arrival]]:
-    """One noisy measurement per tick, each delayed by a draw of ``delay`` and
-    lost as ``loss`` decides (the channel's own models).
+    """One noisy measurement per tick, sent over the downlink ``link`` (a
+    direction's configuration, or a bare delay model: :func:`simulated_link`;
+    ``loss`` in place of its loss model).
 
-    Returns, for every tick 0..k, the measurements arriving in it (in the order
-    the channel would release them: by arrival time, then by seq). Arrivals
-    after the last tick are dropped. The default noise is the paper's motion
-    capture (variance 3.58 mm^2).
+    Returns, for every tick 0..k, the measurements arriving in it, in the order
+    the channel releases them (by delivery time); a duplicated one arrives
+    twice. Arrivals after the last tick are dropped. The default noise is the
+    paper's motion capture (variance 3.58 mm^2).
     """
     k = len(traj.truth)
-    rate = 1.0 / traj.dt_s
-    per_tick: list[list[tuple[float, Arrival]]] = [[] for _ in range(k)]
+    dt = traj.dt_s
     noise = rng.normal(0.0, noise_std, size=(k, 3))
+    down: SimulatedLink[int] = simulated_link(link, rng, loss)
     for i in range(k):
-        if loss is not None and loss.lost(rng):
-            continue
-        d = delay.sample(rng)
-        arrival = i + round(d * rate)
-        if arrival >= k:
-            continue
-        z = traj.truth[i] + noise[i]
-        z[2] = motion.wrap_angle(float(z[2]))
-        per_tick[arrival].append((d, Arrival(i, i, arrival, z)))
-    return [[a for _, a in sorted(ev, key=lambda e: (e[0], e[1].seq))] for ev in per_tick]
+        down.send(i * dt, "pose", POSE_BYTES, i)
+    out: list[list[Arrival]] = []
+    for t, arrived in zip(range(k), deliveries_by_tick(down, dt), strict=False):
+        tick = []
+        for i in arrived:
+            z = traj.truth[i] + noise[i]
+            z[2] = motion.wrap_angle(float(z[2]))
+            tick.append(Arrival(i, i, t, z))
+        out.append(tick)
+    return out
 
 
 def run_estimators(

@@ -5,28 +5,30 @@ Nothing here is a second copy: the operator is the live operator's own loop
 (:class:`~operator_site.loop.OperatorLoop`, with its estimators, round-trip
 compensation and displays), the command source the live one
 (:data:`~operator_site.sources.SOURCES`), the robot the plant the simulated
-robot's wheels run (:class:`~tp_common.model.plant.Plant`, the driver's limits
-included) and held back by what it hits (:class:`~tp_common.task.RoomContact`:
-a step that would sink its footprint into a box, a wall or a walking person
-is not taken, so a collision costs time as live), the delays and losses the
-channel's models, and the metrics the one pure function
+robot's wheels run (:class:`~tp_common.model.plant.Plant`) and held back by
+what it hits (:class:`~tp_common.task.RoomContact`: a step that would sink its
+footprint into a box, a wall or a walking person is not taken, so a collision
+costs time as live), the robot's command gate the live robot's own
+(:class:`~remote_site.safety.CommandGate`: newest by ``seq``, freshness,
+watchdog, the driver's limits), the links the channel's own
+(:class:`~channel.link.Impairer` and its release order: loss, duplication,
+delay, reordering or FIFO), and the metrics the one pure function
 (:func:`tp_common.task.task_metrics`). What is left out of the live run:
 physics beyond that (no sliding along an obstacle, no bounce, people walk
-through a robot at rest rather than push it), the robot's watchdog and
-stale-command check (commands stream at 50 Hz and are never older than the
-longest delay here), and the camera.
+through a robot at rest rather than push it), and the camera.
 
 Time runs in ticks of ``1 / [remote] rate_hz`` (the operator's must be the
-same). The robot, at tick ``j``: applies the newest command (by ``seq``) that
-has arrived by then, takes its pose (the truth plus the configured noise, sent
-over the downlink), and steps. A command sent in tick ``s`` arrives in tick ``s
-+ max(1, round(delay * rate))``: at least one tick on the way, as on a wire.
-The operator wakes in the tick before each command tick with every pose
-arrived by then (so the command is chosen on an estimate that includes them,
-as live, where poses are fused every few milliseconds) and in the command
-tick. Fusing once a command period rather than every 4 ms changes no command
-(each is chosen on the same poses) and costs an AS-EKF with a 1 s horizon a
-fifth of the updates.
+same). The robot, at tick ``j``: offers its gate the commands that reached it
+and takes the gate's output, takes its pose (the truth plus the configured
+noise, sent over the downlink), and steps. A copy the link delivers at time
+``T`` is handed over in the tick nearest ``T``, in release order; a command
+sent in tick ``s`` reaches the robot in tick ``s + 1`` at the earliest (at
+least one tick on the way, as on a wire). The operator wakes in the tick
+before each command tick with every pose arrived by then (so the command is
+chosen on an estimate that includes them, as live, where poses are fused every
+few milliseconds) and in the command tick. Fusing once a command period rather
+than every 4 ms changes no command (each is chosen on the same poses) and
+costs an AS-EKF with a 1 s horizon a fifth of the updates.
 """
 
 from __future__ import annotations
@@ -39,18 +41,22 @@ from pathlib import Path
 
 import numpy as np
 
+from channel.link import SimulatedLink
 from operator_site.loop import Arrival, OperatorLoop, TickInput
 from operator_site.sources import MoveAndWaitDriver, PursuitDriver, make_source
 from tp_common.config import RunConfig
 from tp_common.model.plant import Plant
 from tp_common.task import RoomContact, Task, read_task, task_metrics
 from tp_common.wire import CmdVel, Pose
-
-#: Wall-clock time (ns) of tick 0 offline: any time serves, the loop only
-#: takes differences.
-START_NS = 1_000_000_000_000
-#: The robot's and the operator's session names offline.
-ROBOT, OPERATOR = "robot-offline", "operator-offline"
+from tp_lab.offline import (
+    CMD_BYTES,
+    OPERATOR,
+    POSE_BYTES,
+    ROBOT,
+    START_NS,
+    robot_gate,
+    simulated_link,
+)
 
 
 @dataclass
@@ -99,9 +105,11 @@ def run_task_offline(
     dt = remote.dt_s
     rate = remote.rate_hz
     dt_ns = round(dt * 1e9)
-    up, down = cfg.channel.uplink, cfg.channel.downlink
-    up_delay, down_delay = up.delay.build(), down.delay.build()
-    up_loss, down_loss = up.loss.build(), down.loss.build()
+    # The channel's own links, drawing from the run's generator, and the robot's
+    # own command gate.
+    up: SimulatedLink[CmdVel] = simulated_link(cfg.channel.uplink, rng)
+    down: SimulatedLink[Pose] = simulated_link(cfg.channel.downlink, rng)
+    gate = robot_gate(cfg)
     noise = np.array(
         [math.sqrt(remote.pose_noise_var_m2)] * 2 + [math.sqrt(remote.yaw_noise_var_rad2)]
     )
@@ -120,37 +128,35 @@ def run_task_offline(
     # The longest a run may take: the driver's timeout and the settling, with margin.
     max_ticks = round((op.task.timeout_s + op.settle_s + 5.0) * rate)
     truth = np.zeros((max_ticks + 2, 3))
-    # Commands on the uplink: arrival tick -> [(seq, (v, w))]; poses on the downlink.
-    cmd_in: dict[int, list[tuple[int, tuple[float, float]]]] = {}
-    pose_in: dict[int, list[Arrival]] = {}
-    applied_seq, applied_u = -1, (0.0, 0.0)
     robot_tick = 0  # the next tick the robot runs
     seq = 1
-    handed = 0  # poses handed over up to (not including) this arrival tick
+    last_cmd_tick = 0  # the tick the last command in flight reaches the robot
 
     def send(cmds: tuple[CmdVel, ...], tick: int) -> None:
+        # Sent in tick ``tick``: the robot, which has run it already, takes a
+        # command in the next tick at the earliest (at least one tick on the way).
+        nonlocal last_cmd_tick
         for c in cmds:
-            if up_loss.lost(rng):
-                continue
-            at = tick + max(1, round(up_delay.sample(rng) * rate))
-            cmd_in.setdefault(at, []).append((c.seq, (c.linear, c.angular)))
+            for target in up.send(tick * dt, "cmd_vel", CMD_BYTES, c):
+                last_cmd_tick = max(last_cmd_tick, tick + 1, round(target * rate))
 
     def robot_until(last: int) -> None:
-        nonlocal robot_tick, applied_seq, applied_u, seq
+        # The robot at tick j: offers the gate the commands that reached it,
+        # takes the gate's output, measures its pose and sends it, and steps.
+        nonlocal robot_tick, seq
         for j in range(robot_tick, last + 1):
-            for s, u in cmd_in.pop(j, ()):
-                if s > applied_seq:  # the command gate: newest by seq
-                    applied_seq, applied_u = s, u
+            now_s, wall_ns = j * dt, START_NS + j * dt_ns
+            for _, c in up.release((j + 0.5) * dt):
+                gate.offer(c, now_s, wall_ns)
+            motor = gate.output(now_s, dt)
             x = plant.x
             truth[j] = x
-            if not down_loss.lost(rng):
-                z = x + rng.normal(0.0, noise)
-                at = j + round(down_delay.sample(rng) * rate)
-                p = Pose(seq, START_NS + j * dt_ns, j, float(z[0]), float(z[1]),
-                         float(z[2]), applied_seq, None, ROBOT)  # fmt: skip
-                pose_in.setdefault(at, []).append(Arrival(p, START_NS + at * dt_ns))
+            z = x + rng.normal(0.0, noise)
+            p = Pose(seq, wall_ns, j, float(z[0]), float(z[1]), float(z[2]),
+                     motor.cmd_seq, None, ROBOT)  # fmt: skip
+            down.send(now_s, "pose", POSE_BYTES, p)
             seq += 1
-            plant.step(*applied_u)
+            plant.step(motor.linear_mps, motor.angular_radps)
         robot_tick = last + 1
 
     def wakes() -> Iterator[int]:
@@ -169,9 +175,10 @@ def run_task_offline(
         robot_until(wake)
         arrived: list[Arrival] = []
         if wake % every:  # the poses go in once a command period (one fusion)
-            for at in range(handed, wake + 1):
-                arrived += pose_in.pop(at, [])
-            handed = wake + 1
+            # In release order, each arriving in its tick nearest its delivery.
+            for target, p in down.release((wake + 0.5) * dt):
+                at = min(round(target * rate), wake)
+                arrived.append(Arrival(p, START_NS + at * dt_ns))
         out = loop.advance(TickInput(poses=arrived), START_NS + wake * dt_ns)
         send(out.commands, wake)
         if out.finished:
@@ -179,7 +186,7 @@ def run_task_offline(
     # The halt, then the robot runs on until every command in flight has landed
     # and it has come to rest.
     send(tuple(loop.halt(START_NS + robot_tick * dt_ns)), robot_tick)
-    end = max([robot_tick, *cmd_in]) + round(1.0 * rate)
+    end = max(robot_tick, last_cmd_tick) + round(1.0 * rate)
     end = min(end, len(truth) - 1)
     robot_until(end)
     poses = truth[: end + 1]
