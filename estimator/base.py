@@ -180,6 +180,9 @@ class EstimatorBase:
     """
 
     name = "base"
+    #: Of the measurements of one batch it fuses only the newest (the estimators
+    #: that show the newest measurement in some form).
+    fuses_newest_only = False
 
     def __init__(self, max_lag: int | None = None, gate_chi2: float = 0.0) -> None:
         self.stats = EstimatorStats()

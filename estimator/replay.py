@@ -255,6 +255,8 @@ class _NewestMeasurement(EstimatorBase):
     one already used, is ignored, since it would move the estimate back in time.
     No covariance is modelled: :attr:`P` is zero."""
 
+    fuses_newest_only = True
+
     def __init__(self, x0: np.ndarray, max_lag: int | None) -> None:
         super().__init__(max_lag=max_lag)
         self._x = np.asarray(x0, dtype=float).copy()

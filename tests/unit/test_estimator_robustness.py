@@ -86,7 +86,7 @@ def test_a_bad_command_is_refused_and_the_last_valid_one_holds(
 def test_a_batch_that_does_not_pair_up_is_refused_not_raised(cfg: RunConfig, name: str) -> None:
     est = _all(cfg)[name]
     _drive(est)
-    newest_only = name in ("measured", "dead_reckoning")  # they take one of a batch
+    newest_only = getattr(est, "fuses_newest_only", False)  # they take one of a batch
     z = np.zeros((2, 3))
     assert est.update_batch(z, [1, 2, 3]) == (1 if newest_only else 2)  # a lag too many
     assert est.stats.rejected_malformed == 1
