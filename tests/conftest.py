@@ -131,6 +131,18 @@ def zenoh_client(endpoint: str) -> zenoh.Session:
     return join(endpoint, "peer")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def session_state_home(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """The robots of fixtures wider than a test (a module's run, set up before
+    :func:`robot_state_home`) keep their latch in the test session's folder,
+    never in the machine's default one, which every other run there shares: a
+    robot killed there, or ended latched, made the next run's robot start latched."""
+    home = tmp_path_factory.mktemp("session-state")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("XDG_STATE_HOME", str(home))
+        yield home
+
+
 @pytest.fixture(autouse=True)
 def robot_state_home(
     tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch

@@ -224,11 +224,19 @@ def start_run(tmp: Path, extra_toml: str = "") -> Run:
     """Channel, robot and operator (``source = "web"``, the console on a free
     port) on a free loopback endpoint; returns once the operator drives."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # The robot keeps its e-stop latch in a folder of this run's own. A run
+    # starts in a module's fixture, before the per-test folder of conftest's
+    # robot_state_home is set: without this its robot shared the machine's
+    # default folder with every other run there, and started latched whenever
+    # the last robot to use it had been killed or had ended latched (the tests'
+    # old flakiness: the page drove, the robot stood still, until a test cleared).
     path = write_config(
         tmp / "run.toml",
         f"""
 [zenoh]
 endpoint = "{endpoint}"
+[remote]
+state_dir = "{tmp / "robot-state"}"
 [operator]
 source = "web"
 out_dir = "{tmp / "runs"}"

@@ -28,12 +28,7 @@ from console_run import (
 )
 from test_console_loopback import ws_url
 
-# Known flaky on this 2-core machine (session 5): now and then a page's input
-# does not reach the operator in the first seconds of a test (a page that
-# "drives" sends nothing on the wire), in a different test each time, and only
-# when the whole module runs; not understood yet. A failing test is run again,
-# up to twice, with the same assertions; a real regression fails all three.
-pytestmark = [needs_browser, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+pytestmark = [needs_browser]
 #: "At once", generously: a command goes out within milliseconds of the page's
 #: event (benchmarks/console.py), but the tests run on a shared, busy machine.
 AT_ONCE_S = 0.2
@@ -89,6 +84,13 @@ def test_the_page_loads_with_the_token_and_is_refused_without(run: Run, browser)
     page.reload()  # the page's cookie carries it
     page.wait_for_selector("#conn:has-text('connected')")
     context.close()
+
+
+def test_the_robot_keeps_its_latch_in_this_runs_own_folder(run: Run) -> None:
+    """Not in the machine's shared one, where another run's robot, killed or
+    ended latched, would make this one start latched (the page drives, the
+    robot stands still)."""
+    assert (run.tmp / "robot-state" / "estop.json").is_file()
 
 
 def test_the_status_updates(run: Run, browser) -> None:

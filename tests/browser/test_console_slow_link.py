@@ -19,12 +19,7 @@ from console_run import (
     stop_run_procs,
 )
 
-# Known flaky on this 2-core machine (session 5): now and then a page's input
-# does not reach the operator in the first seconds of a test (a page that
-# "drives" sends nothing on the wire), in a different test each time, and only
-# when the whole module runs; not understood yet. A failing test is run again,
-# up to twice, with the same assertions; a real regression fails all three.
-pytestmark = [needs_browser, pytest.mark.flaky(reruns=2, reruns_delay=1)]
+pytestmark = [needs_browser]
 DELAY_S = 0.5
 
 
