@@ -43,26 +43,26 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import zenoh
 
-from operator_site.display import Display
 from operator_site.estop import EStopSender, declare_estop_publisher
 from operator_site.loop import SAMPLES_KEPT, Arrival, OperatorLoop, TickInput, TickOutput
 from operator_site.mcap_record import FILE_NAME as MCAP_FILE_NAME
-from operator_site.mcap_record import Frames, McapRecord
 from operator_site.metrics import format_table
 from operator_site.report import Evaluation, evaluate, percentiles, task_summary
 from operator_site.run_guard import METRICS_NAME, RunGuard
+from operator_site.sinks import RRD_NAME, Frame, Opening, Sink, open_sinks
 from operator_site.sources import CommandSource, EStopHold, WebSource, make_source
 from operator_site.views import Views
 from operator_site.web_viewer import WebViewer
 from tp_common import jsonio
 from tp_common.cli import StopFlag
-from tp_common.config import RunConfig, split_bind
+from tp_common.config import RunConfig
 from tp_common.session import open_session
 from tp_common.timing import RateLoop
 from tp_common.tomlfile import config_text
@@ -264,8 +264,9 @@ def run_operator(cfg: RunConfig, stop: StopFlag, *, viewer: str | WebViewer = "n
 
 class _Station:
     """One run's wiring around the loop: Zenoh in (the inbox, the robot's
-    presence) and out (the command publisher), the display, the views renderer,
-    and what only the live loop measures (its timing, the fusion latency)."""
+    presence) and out (the command publisher), the outputs (:mod:`operator_site.sinks`),
+    the views renderer, and what only the live loop measures (its timing, the
+    fusion latency)."""
 
     def __init__(
         self,
@@ -273,23 +274,22 @@ class _Station:
         inbox: Inbox,
         presence: RobotPresence,
         put_cmd: Callable[[CmdVel], None],
-        display: Display,
+        sinks: Sequence[Sink],
         views: Views | None,
         bad: BadMessages,
         command_rate_hz: float,
         console: ConsoleServer | None = None,
         web: WebSource | None = None,
-        record: McapRecord | None = None,
     ) -> None:
         self.run_dir = run_dir
-        #: ``run.mcap``'s writer: it is handed what arrived and what was sent.
-        self.record = record
+        #: The run's outputs: each is handed every wake-up's frame and the commands sent.
+        self.sinks = list(sinks)
+        #: The browser console, for its summary in metrics.json.
         self.console = console
         #: The web source, whose changes are sent at once.
         self.web = web
         self.inbox = inbox
         self.presence = presence
-        self.display = display
         self.views = views
         self.bad = bad
         self._put_cmd = put_cmd
@@ -323,15 +323,15 @@ class _Station:
         out = loop.advance(inputs, now_ns)
         done = time.time_ns()
         self.latencies_ns.extend(done - a.arrived_ns for a in arrived)
-        if self.record is not None:
-            self._record(loop, inputs, out, done)
         if out.commands:
             self.send(out.commands)
             if not out.prompt:  # the loop's period is the command clock's
                 self.timing.record()
-        self.draw(out)
-        if self.console is not None:
-            self.console.publish(out)
+        frame = Frame(loop, inputs, out, done)
+        for sink in self.sinks:
+            sink.frame(frame)
+        if (r := out.view_request) is not None and views is not None:
+            views.request(r.step, r.asekf, r.truth, r.delayed)
         self.wakes += 1
         if self._last_wake_ns:
             gap_s = (now_ns - self._last_wake_ns) * 1e-9
@@ -339,48 +339,19 @@ class _Station:
         self._last_wake_ns = now_ns
         return out
 
-    def _record(self, loop: OperatorLoop, inputs: TickInput, out: TickOutput, now_ns: int) -> None:
-        """Hand ``run.mcap`` what arrived in this wake-up and, with a display frame, each
-        estimator's pose for the newest tick (what the frame draws)."""
-        record = self.record
-        assert record is not None
-        record.truth(inputs.truth)
-        for a in inputs.poses:
-            record.pose(a.pose, a.arrived_ns)
-        if inputs.frame is not None:
-            record.camera(inputs.frame, now_ns)
-        if out.frame is not None:
-            stamp_ns = loop.due_ns(max(0, loop.ticks - 1))
-            for name, est in loop.estimators.items():
-                record.estimate(name, stamp_ns, now_ns, est.x, est.P)
-
     def send(self, commands: Sequence[CmdVel]) -> None:
-        """Publish ``commands`` (and record them)."""
+        """Publish ``commands`` (and hand them to the outputs)."""
         for c in commands:
             self._put_cmd(c)
-            if self.record is not None:
-                self.record.command(c)
+        for sink in self.sinks:
+            sink.sent(commands)
 
-    def draw(self, out: TickOutput) -> None:
-        """Log what a wake-up draws: at most one image, and one piece of a frame
-        for each tick run (none for the tick of an image)."""
-        display, t_s = self.display, out.t_s
-        for e in out.events:
-            display.event(t_s, e.text, e.level)
-        if (f := out.frame) is not None:
-            display.frame(t_s, f.poses, f.cov_xy, f.people_xy)
-            for entity, value in f.scalars:
-                display.scalar(entity, t_s, value)
-            display.status(t_s, f.status)
-        pieces = out.ticks
-        if (im := out.image) is not None:
-            display.image(im.entity, t_s, im.rgb, im.width, im.height)
-            pieces -= 1
-        for _ in range(pieces):
-            if not display.pump():
-                break
-        if (r := out.view_request) is not None and self.views is not None:
-            self.views.request(r.step, r.asekf, r.truth, r.delayed)
+    def close_sinks(self, t_s: float) -> dict[str, object]:
+        """Close every output at run time ``t_s`` (s); what they add to metrics.json."""
+        said: dict[str, object] = {}
+        for sink in self.sinks:
+            said.update(sink.close(t_s))
+        return said
 
 
 def _sender() -> str:
@@ -414,106 +385,88 @@ def _robot_stats(console: ConsoleServer, bad: BadMessages) -> Callable[[zenoh.Sa
 
 def drive(cfg: RunConfig, stop: StopFlag, *, viewer: str | WebViewer = "none") -> RunResult | None:
     """The operator's run; ``None`` if the robot never answered."""
+    with ExitStack() as stack:
+        return _drive(cfg, stop, viewer, stack)
+
+
+def _drive(
+    cfg: RunConfig, stop: StopFlag, viewer: str | WebViewer, stack: ExitStack
+) -> RunResult | None:
+    """:func:`drive`, with every resource it opens closed by ``stack``."""
     keys = Keys(cfg.zenoh.namespace, cfg.zenoh.robot_id)
     op = cfg.operator
     bad = BadMessages(log)
     inbox = Inbox(bad)
     presence = RobotPresence()
     session = open_session(cfg.zenoh, "operator")
-    source: CommandSource | None = None
-    views: Views | None = None
-    console: ConsoleServer | None = None
-    record: McapRecord | None = None
+    stack.callback(session.close)
     sender = _sender()
+    console: ConsoleServer | None = None
+    if op.console:
+        console = _start_console(cfg, session, keys, sender, bad)
+        stack.callback(console.close)
+    put_cmd, pose_key, subs, close_wire = _wire(cfg, session, keys, inbox, presence, bad)
+    if console is not None:
+        stats = _robot_stats(console, bad)
+        subs.append(session.declare_subscriber(keys.inp(OPERATOR, "stats"), stats))
+    first = _first_pose(inbox, stop, pose_key, op.wait_for_robot_s)
+    if first is None:
+        return None
+    source: CommandSource = make_source(op, cfg.robot, op.command_dt_s)
+    web = source if isinstance(source, WebSource) else None
+    if web is not None:
+        web.on_change = inbox.wake.set  # a key pressed or released wakes the loop
+    if console is not None:
+        source = EStopHold(source)
+        console.attach(source)
+    stack.callback(source.close)
+    loop = OperatorLoop(cfg, source, first, sender)
+    views: Views | None = None
+    if op.view_rate_hz > 0:
+        views = Views(cfg)
+        stack.callback(views.close)
+    run_dir = _new_run_dir(Path(op.out_dir))
+    # Beside the run from its first instant: a crash leaves the folder readable.
+    guard = RunGuard(run_dir)
+    (run_dir / CONFIG_NAME).write_text(config_text(cfg))
+    sinks = open_sinks(Opening(cfg, run_dir, loop, viewer, console), stack)
+    if views is not None and not views.wait_started(VIEWS_START_TIMEOUT_S):
+        log.warning("views: the renderer is not up; no predicted view until it is")
+    station = _Station(
+        run_dir, inbox, presence, put_cmd, sinks, views, bad, 1.0 / op.command_dt_s, console, web
+    )
+    # Poses that arrived while the run was set up are older than its start:
+    # counted as received, not fused.
+    loop.note_poses(inbox.drain())
+    log.info("driving with the %s source", source.name)
+    # What was built so far lives for the whole run: out of the collector's
+    # reach, full collections (tens of ms with rerun and pybullet loaded)
+    # stay short inside the loop, as in the remote.
+    gc.collect()
+    gc.freeze()
+    station.timing.restart()  # the set-up above is not a command period
+    loop.start(time.time_ns())
+    snapshots = _Snapshots(loop, station)
     try:
-        if op.console:
-            console = _start_console(cfg, session, keys, sender, bad)
-        put_cmd, pose_key, subs, close_wire = _wire(cfg, session, keys, inbox, presence, bad)
-        if console is not None:
-            stats = _robot_stats(console, bad)
-            subs.append(session.declare_subscriber(keys.inp(OPERATOR, "stats"), stats))
-        first = _first_pose(inbox, stop, pose_key, op.wait_for_robot_s)
-        if first is None:
-            return None
-        source = make_source(op, cfg.robot, op.command_dt_s)
-        web = source if isinstance(source, WebSource) else None
-        if web is not None:
-            web.on_change = inbox.wake.set  # a key pressed or released wakes the loop
-        if console is not None:
-            source = EStopHold(source)
-            console.attach(source)
-        loop = OperatorLoop(cfg, source, first, sender)
-        if op.view_rate_hz > 0:
-            views = Views(cfg)
-        run_dir = _new_run_dir(Path(op.out_dir))
-        # Beside the run from its first instant: a crash leaves the folder readable.
-        guard = RunGuard(run_dir)
-        (run_dir / CONFIG_NAME).write_text(config_text(cfg))
-        display = Display(run_dir / "operator.rrd", cfg.robot, cfg.remote.room, viewer)
-        if op.record.mcap or op.foxglove.enabled:
-            ros2 = cfg.ros2
-            record = McapRecord.open(
-                run_dir / MCAP_FILE_NAME if op.record.mcap else None,
-                loop.track_names,
-                Frames(ros2.world_frame, ros2.base_frame, ros2.camera_frame),
-                pose_period_s=1.0 / op.display_rate_hz,
-                flush_period_s=op.record.mcap_flush_period_s,
-                feed=split_bind(op.foxglove.bind) if op.foxglove.enabled else None,
-            )
-            if record is not None and record.feed_port:
-                host = split_bind(op.foxglove.bind)[0]
-                print(f"tp-operator: foxglove feed at ws://{host}:{record.feed_port}", flush=True)
-        if display.viewer_url:
-            print(f"tp-operator: web viewer at {display.viewer_url}", flush=True)
-            if console is not None:
-                console.viewer_url = display.viewer_url
-        if views is not None and not views.wait_started(VIEWS_START_TIMEOUT_S):
-            log.warning("views: the renderer is not up; no predicted view until it is")
-        station = _Station(
-            run_dir, inbox, presence, put_cmd, display, views, bad, 1.0 / op.command_dt_s, console,
-            web, record,
-        )  # fmt: skip
-        # Poses that arrived while the run was set up are older than its start:
-        # counted as received, not fused.
-        loop.note_poses(inbox.drain())
-        log.info("driving with the %s source", source.name)
-        # What was built so far lives for the whole run: out of the collector's
-        # reach, full collections (tens of ms with rerun and pybullet loaded)
-        # stay short inside the loop, as in the remote.
-        gc.collect()
-        gc.freeze()
-        station.timing.restart()  # the set-up above is not a command period
-        loop.start(time.time_ns())
-        snapshots = _Snapshots(loop, station)
-        try:
-            _run(loop, station, stop, op.fuse_interval_s)
-        finally:
-            snapshots.stop()
-        gc.unfreeze()
-        station.send(loop.halt(time.time_ns()))
-        for sub in subs:
-            sub.undeclare()
-        close_wire()
-        display.close(loop.ticks * loop.dt_s)
-        log.info(
-            "loop: commands %s; %d wake-ups; %d ticks caught up, %d commands skipped",
-            station.timing.summary(), station.wakes, loop.late_ticks, loop.skipped_commands,
-        )  # fmt: skip
-        if stop.is_set():
-            log.info("stopped by %s after %d ticks", stop.signal_name or "request", loop.ticks)
-        result = _finish(loop, station, "interrupted" if stop.is_set() else "completed")
-        guard.done()
-        return result
+        _run(loop, station, stop, op.fuse_interval_s)
     finally:
-        if record is not None:  # a run ended by an exception still finishes its file
-            record.close()
-        if console is not None:
-            console.close()
-        if source is not None:
-            source.close()
-        if views is not None:
-            views.close()
-        session.close()
+        snapshots.stop()
+    gc.unfreeze()
+    station.send(loop.halt(time.time_ns()))
+    for sub in subs:
+        sub.undeclare()
+    close_wire()
+    # The outputs are finished before the figures, which say what they wrote.
+    said = station.close_sinks(loop.ticks * loop.dt_s)
+    log.info(
+        "loop: commands %s; %d wake-ups; %d ticks caught up, %d commands skipped",
+        station.timing.summary(), station.wakes, loop.late_ticks, loop.skipped_commands,
+    )  # fmt: skip
+    if stop.is_set():
+        log.info("stopped by %s after %d ticks", stop.signal_name or "request", loop.ticks)
+    result = _finish(loop, station, "interrupted" if stop.is_set() else "completed", said)
+    guard.done()
+    return result
 
 
 def _wire(
@@ -624,29 +577,23 @@ class _Snapshots:
         self._thread.join()
 
 
-def _finish(loop: OperatorLoop, station: _Station, ended: str) -> RunResult:
+def _finish(
+    loop: OperatorLoop, station: _Station, ended: str, said: dict[str, object]
+) -> RunResult:
     """Errors against truth, the trajectory CSV and metrics.json of a run that
-    ``ended`` ("completed", or "interrupted" by a stop)."""
+    ``ended`` ("completed", or "interrupted" by a stop), with what its outputs
+    ``said`` when they closed."""
     ev = evaluate(loop)
     if ev.trajectory is not None:
         write_trajectory(station.run_dir / "trajectory.csv", ev.trajectory, ev.trajectory_t0_s)
     summary = _summary(loop, station, ev, ended)
-    record = station.record
-    if record is not None:
-        mcap = record.close()
-        if loop.cfg.operator.record.mcap:
-            summary["mcap"] = mcap
-        if loop.cfg.operator.foxglove.enabled:
-            summary["foxglove"] = {
-                "port": record.feed_port,
-                "sent": record.feed_sent,
-                "error": record.feed_error,
-            }
+    summary.update(said)
     metrics_path = station.run_dir / METRICS_NAME
     jsonio.write_atomic(metrics_path, summary)
+    mcap = station.run_dir / MCAP_FILE_NAME
     return RunResult(
-        station.run_dir, station.display.rrd_path, metrics_path, ev.metrics, summary,
-        record.path if record is not None else None,
+        station.run_dir, station.run_dir / RRD_NAME, metrics_path, ev.metrics, summary,
+        mcap if "mcap" in said else None,
     )  # fmt: skip
 
 

@@ -223,10 +223,21 @@ def test_faults_feedback_lost_and_robot_gone(
         zero_window = probe.commands_between(t_gone + 0.01, time.monotonic())
         assert len(zero_window) > 40  # 1 s of commands at 50 Hz, still sent
         assert all(v == 0.0 and w == 0.0 for v, w in zero_window)
-        # It comes back (a fresh robot at the origin) and the path resumes.
+        # It comes back (a fresh robot at the origin), latched: it was killed, so
+        # it starts latched (remote_site/state.py) and stays put with the
+        # operator still sending, until a CLEAR; then the path resumes.
         remote2 = start("remote_site", "--config", cfg)
         procs.append(remote2)
         t_back = log.wait_for("the robot is back", time.monotonic(), 60)
+        time.sleep(1.0)  # the interval measured: a second of the operator's commands
+        assert _travelled(probe.truth_since(t_back)) < 0.002, probe.last_truth()
+        cleared = subprocess.run(
+            [sys.executable, "-m", "operator_site.estop", "clear", "--config", cfg, "--wait", "20"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert cleared.returncode == 0, cleared.stderr
         deadline = time.monotonic() + 10
         while _travelled(probe.truth_since(t_back)) < 0.05:  # the new robot drives on
             assert time.monotonic() < deadline, probe.last_truth()
