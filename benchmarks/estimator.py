@@ -74,13 +74,15 @@ def main() -> None:
         fast_steps = max(50, int(3000 * scale))
         dense_steps = {50: 200, 150: 20, 500: 3}[N]
         results["asekf"][str(N)] = _summary(
-            _time_steps(AsEkf(x0, P0, Q, R, N), fast_steps, lag, 200)
+            _time_steps(AsEkf(x0, P0=P0, Q=Q, R=R, horizon_steps=N), fast_steps, lag, 200)
         )
         results["replay"][str(N)] = _summary(
-            _time_steps(ReplayEkf(x0, P0, Q, R, N, DT), fast_steps, lag, 200)
+            _time_steps(
+                ReplayEkf(x0, P0=P0, Q=Q, R=R, horizon_steps=N, dt_s=DT), fast_steps, lag, 200
+            )
         )
         results["dense"][str(N)] = _summary(
-            _time_steps(DenseAsEkf(x0, P0, Q, R, N), dense_steps, lag, 2)
+            _time_steps(DenseAsEkf(x0, P0=P0, Q=Q, R=R, horizon_steps=N), dense_steps, lag, 2)
         )
     ns = np.array(HORIZONS, dtype=float)
     cost = np.array([results["asekf"][str(N)]["median_us"] for N in HORIZONS])

@@ -61,6 +61,7 @@ class AsEkf(EstimatorBase):
     def __init__(
         self,
         x0: np.ndarray,
+        *,
         P0: np.ndarray,
         Q: np.ndarray,
         R: np.ndarray,
@@ -239,6 +240,7 @@ class AsEkfPmf(AsEkf):
     def __init__(
         self,
         x0: np.ndarray,
+        *,
         P0: np.ndarray,
         Q: np.ndarray,
         R: np.ndarray,
@@ -253,7 +255,15 @@ class AsEkfPmf(AsEkf):
         pmf = np.asarray(pmf, dtype=float)
         if pmf.ndim != 1 or pmf.size == 0 or np.any(pmf < 0) or pmf.sum() <= 0:
             raise ValueError("pmf must be a non-empty, non-negative vector")
-        super().__init__(x0, P0, Q, R, pmf.size - 1, gate_chi2, velocity_noise)
+        super().__init__(
+            x0,
+            P0=P0,
+            Q=Q,
+            R=R,
+            horizon_steps=pmf.size - 1,
+            gate_chi2=gate_chi2,
+            velocity_noise=velocity_noise,
+        )
         self.min_prob = min_prob
         self.set_pmf(pmf)
 

@@ -57,19 +57,19 @@ class AsEkfDyn(AsEkf):
     def __init__(
         self,
         x0: np.ndarray,
+        *,
         P0: np.ndarray,
         Q: np.ndarray,
         R: np.ndarray,
         horizon_steps: int,
         params: tuple[float, float, float],
         q_speed: tuple[float, float],
-        *,
         learn: bool = False,
         params_var: tuple[float, float, float] = (0.0, 0.0, 0.0),
         q_params: tuple[float, float, float] = (0.0, 0.0, 0.0),
         gate_chi2: float = 0.0,
     ) -> None:
-        super().__init__(x0, P0, Q, R, horizon_steps, gate_chi2)
+        super().__init__(x0, P0=P0, Q=Q, R=R, horizon_steps=horizon_steps, gate_chi2=gate_chi2)
         self.learn = learn
         self.params = (float(params[0]), float(params[1]), float(params[2]))
         s, qs, p0s = dynamics.extra_states(self.params, q_speed, learn, params_var, q_params)

@@ -43,6 +43,7 @@ class Ekf(EstimatorBase):
     def __init__(
         self,
         x0: np.ndarray,
+        *,
         P0: np.ndarray,
         Q: np.ndarray,
         R: np.ndarray,

@@ -21,7 +21,7 @@ class DenseAsEkf:
     """
 
     def __init__(
-        self, x0: np.ndarray, P0: np.ndarray, Q: np.ndarray, R: np.ndarray, horizon_steps: int
+        self, x0: np.ndarray, *, P0: np.ndarray, Q: np.ndarray, R: np.ndarray, horizon_steps: int
     ) -> None:
         self.m = horizon_steps + 1
         self.X = np.tile(np.asarray(x0, dtype=float), self.m)

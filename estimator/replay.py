@@ -131,6 +131,7 @@ class ReplayEkf(LazyCovariances, EstimatorBase):
     def __init__(
         self,
         x0: np.ndarray,
+        *,
         P0: np.ndarray,
         Q: np.ndarray,
         R: np.ndarray,
@@ -291,7 +292,7 @@ class DeadReckoning(_NewestMeasurement):
 
     name = "dead_reckoning"
 
-    def __init__(self, x0: np.ndarray, horizon_steps: int, dt_s: float) -> None:
+    def __init__(self, x0: np.ndarray, *, horizon_steps: int, dt_s: float) -> None:
         super().__init__(x0, max_lag=int(horizon_steps))
         self.N = int(horizon_steps)
         self._dt_s = dt_s

@@ -30,6 +30,7 @@ class ReplayDynEkf(LazyCovariances, EstimatorBase):
     def __init__(
         self,
         x0: np.ndarray,
+        *,
         P0: np.ndarray,
         Q: np.ndarray,
         R: np.ndarray,
@@ -37,7 +38,6 @@ class ReplayDynEkf(LazyCovariances, EstimatorBase):
         dt_s: float,
         params: tuple[float, float, float],
         q_speed: tuple[float, float],
-        *,
         learn: bool = False,
         params_var: tuple[float, float, float] = (0.0, 0.0, 0.0),
         q_params: tuple[float, float, float] = (0.0, 0.0, 0.0),

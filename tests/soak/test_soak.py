@@ -12,7 +12,7 @@ from estimator.asekf import AsEkf
 
 def test_covariance_stays_symmetric_positive_definite_for_a_million_steps() -> None:
     """10^6 predicts, a precise measurement every 4th (250,000 updates)."""
-    f = AsEkf(np.zeros(3), P0, Q, R, 3)
+    f = AsEkf(np.zeros(3), P0=P0, Q=Q, R=R, horizon_steps=3)
     rng = np.random.default_rng(1)
     noise = rng.normal(0, 2e-3, (250_000, 3))
     u = np.array([0.3, 0.2])

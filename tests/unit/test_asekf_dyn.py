@@ -124,7 +124,9 @@ def test_with_calibrated_parameters_it_equals_replay_dyn(cfg: RunConfig) -> None
 
 def test_calibrated_without_lag_or_scale_error_it_predicts_as_the_asekf(cfg: RunConfig) -> None:
     est = _estimators(cfg, ["asekf_dyn"], source="calibration", lag_s=0.0)["asekf_dyn"]
-    kin = AsEkf(np.zeros(3), np.eye(3) * 1e-4, np.eye(3) * 1e-9, np.eye(3) * 1e-6, 60)
+    kin = AsEkf(
+        np.zeros(3), P0=np.eye(3) * 1e-4, Q=np.eye(3) * 1e-9, R=np.eye(3) * 1e-6, horizon_steps=60
+    )
     rng = np.random.default_rng(7)
     for u in _commands(rng, 1000):
         est.predict(u, DT_S)  # type: ignore[attr-defined]

@@ -81,9 +81,9 @@ def test_matched_velocity_noise_keeps_the_filter_consistent_along_the_track(make
     def run(Q: np.ndarray, vn: tuple[float, ...]) -> tuple[float, float]:
         f: AsEkf | Ekf
         f = (
-            Ekf(truth[0], P0, Q, R, velocity_noise=vn)
+            Ekf(truth[0], P0=P0, Q=Q, R=R, velocity_noise=vn)
             if make == "ekf"
-            else AsEkf(truth[0], P0, Q, R, 30, velocity_noise=vn)
+            else AsEkf(truth[0], P0=P0, Q=Q, R=R, horizon_steps=30, velocity_noise=vn)
         )
         along = []
         for i in range(len(u)):
@@ -108,7 +108,7 @@ def test_the_asekf_is_consistent_with_late_measurements_under_velocity_noise() -
     """The same robot measured every 0.2 s, each measurement 25 ticks late."""
     density, every, lag = 4e-3, 100, 25
     u, truth, z = _noisy_drive(density, 30000, seed=6)
-    f = AsEkf(truth[0], P0, motion.process_noise(1e-8, 1e-8, DT), R, 30,
+    f = AsEkf(truth[0], P0=P0, Q=motion.process_noise(1e-8, 1e-8, DT), R=R, horizon_steps=30,
               velocity_noise=(density, 0.0, 0.0, 0.0))  # fmt: skip
     for i in range(len(u)):
         f.predict(u[i], DT)
@@ -122,8 +122,8 @@ def test_the_asekf_is_consistent_with_late_measurements_under_velocity_noise() -
 def test_no_velocity_noise_is_exactly_the_old_filter() -> None:
     u, truth, z = _noisy_drive(1e-3, 500, seed=1)
     Q = motion.process_noise(1e-4, 1e-4, DT)
-    a = AsEkf(truth[0], P0, Q, R, 10)
-    b = AsEkf(truth[0], P0, Q, R, 10, velocity_noise=motion.NO_VELOCITY_NOISE)
+    a = AsEkf(truth[0], P0=P0, Q=Q, R=R, horizon_steps=10)
+    b = AsEkf(truth[0], P0=P0, Q=Q, R=R, horizon_steps=10, velocity_noise=motion.NO_VELOCITY_NOISE)
     for i in range(len(u)):
         a.predict(u[i], DT)
         b.predict(u[i], DT)
@@ -141,7 +141,10 @@ def test_command_gains_scale_what_the_kinematic_filters_predict_with() -> None:
     u, truth, _ = _noisy_drive(1e-3, 400, seed=2)
     Q = motion.process_noise(1e-4, 1e-4, DT)
     g = np.array([0.97, 0.955])
-    a, b = AsEkf(truth[0], P0, Q, R, 10), AsEkf(truth[0], P0, Q, R, 10)
+    a, b = (
+        AsEkf(truth[0], P0=P0, Q=Q, R=R, horizon_steps=10),
+        AsEkf(truth[0], P0=P0, Q=Q, R=R, horizon_steps=10),
+    )
     a.set_command_gains(*g)
     a.predict_batch(u[:200], DT)
     b.predict_batch(u[:200] * g, DT)
@@ -183,8 +186,8 @@ def test_the_asekf_matches_replay_on_the_calibrated_model() -> None:
     u, truth, z = _noisy_drive(4e-3, 3000, seed=3)
     Q = motion.process_noise(1e-6, 1e-6, DT)
     alphas = (4e-3, 1e-4, 2e-3, 4e-4)
-    a = AsEkf(truth[0], P0, Q, R, 40, velocity_noise=alphas)
-    b = ReplayEkf(truth[0], P0, Q, R, 40, DT, velocity_noise=alphas)
+    a = AsEkf(truth[0], P0=P0, Q=Q, R=R, horizon_steps=40, velocity_noise=alphas)
+    b = ReplayEkf(truth[0], P0=P0, Q=Q, R=R, horizon_steps=40, dt_s=DT, velocity_noise=alphas)
     for f in (a, b):
         f.set_command_gains(0.97, 0.96)
     lag = 25

@@ -45,7 +45,10 @@ def test_fast_asekf_equals_dense_reference_with_random_delays_drops_duplicates()
     rng = np.random.default_rng(3)
     N = 12
     x0 = np.array([0.1, -0.2, 0.3])
-    fast, dense = AsEkf(x0, P0, Q, R, N), DenseAsEkf(x0, P0, Q, R, N)
+    fast, dense = (
+        AsEkf(x0, P0=P0, Q=Q, R=R, horizon_steps=N),
+        DenseAsEkf(x0, P0=P0, Q=Q, R=R, horizon_steps=N),
+    )
     seq = 0
     recent: list[tuple[int, np.ndarray, int]] = []
     for k in range(2000):
@@ -74,7 +77,10 @@ def test_fast_asekf_equals_dense_reference_with_random_delays_drops_duplicates()
 
 def test_batch_update_equals_sequential_updates() -> None:
     rng = np.random.default_rng(5)
-    a, b = AsEkf(np.zeros(3), P0, Q, R, 20), AsEkf(np.zeros(3), P0, Q, R, 20)
+    a, b = (
+        AsEkf(np.zeros(3), P0=P0, Q=Q, R=R, horizon_steps=20),
+        AsEkf(np.zeros(3), P0=P0, Q=Q, R=R, horizon_steps=20),
+    )
     for k in range(200):
         a.predict(_u(k), DT)
         b.predict(_u(k), DT)
@@ -96,7 +102,7 @@ def test_out_of_order_arrivals_give_the_same_estimate() -> None:
     lags = [2, 9, 5]
     results = []
     for order in ([0, 1, 2], [2, 0, 1]):
-        f = AsEkf(np.zeros(3), P0, Q, R, 10)
+        f = AsEkf(np.zeros(3), P0=P0, Q=Q, R=R, horizon_steps=10)
         for k in range(10):
             f.predict(_u(k), DT)
         for i in order:
@@ -109,11 +115,11 @@ def test_out_of_order_arrivals_give_the_same_estimate() -> None:
 @pytest.mark.parametrize(
     "make",
     [
-        lambda: AsEkf(np.zeros(3), P0, Q, R, 5, gate_chi2=30.0),
-        lambda: AsEkfPmf(np.zeros(3), P0, Q, R, np.ones(6), gate_chi2=30.0),
-        lambda: ReplayEkf(np.zeros(3), P0, Q, R, 5, DT, gate_chi2=30.0),
-        lambda: DeadReckoning(np.zeros(3), 5, DT),
-        lambda: Ekf(np.zeros(3), P0, Q, R),
+        lambda: AsEkf(np.zeros(3), P0=P0, Q=Q, R=R, horizon_steps=5, gate_chi2=30.0),
+        lambda: AsEkfPmf(np.zeros(3), P0=P0, Q=Q, R=R, pmf=np.ones(6), gate_chi2=30.0),
+        lambda: ReplayEkf(np.zeros(3), P0=P0, Q=Q, R=R, horizon_steps=5, dt_s=DT, gate_chi2=30.0),
+        lambda: DeadReckoning(np.zeros(3), horizon_steps=5, dt_s=DT),
+        lambda: Ekf(np.zeros(3), P0=P0, Q=Q, R=R),
     ],
     ids=["asekf", "asekf_pmf", "replay", "dead_reckoning", "ekf"],
 )
@@ -137,9 +143,9 @@ def test_bad_measurements_are_refused_and_counted(make) -> None:  # type: ignore
 @pytest.mark.parametrize(
     "make",
     [
-        lambda: AsEkf(np.zeros(3), P0, Q, R, 5, gate_chi2=30.0),
-        lambda: AsEkfPmf(np.zeros(3), P0, Q, R, np.ones(6), gate_chi2=30.0),
-        lambda: ReplayEkf(np.zeros(3), P0, Q, R, 5, DT, gate_chi2=30.0),
+        lambda: AsEkf(np.zeros(3), P0=P0, Q=Q, R=R, horizon_steps=5, gate_chi2=30.0),
+        lambda: AsEkfPmf(np.zeros(3), P0=P0, Q=Q, R=R, pmf=np.ones(6), gate_chi2=30.0),
+        lambda: ReplayEkf(np.zeros(3), P0=P0, Q=Q, R=R, horizon_steps=5, dt_s=DT, gate_chi2=30.0),
     ],
     ids=["asekf", "asekf_pmf", "replay"],
 )
@@ -226,7 +232,7 @@ def test_pmf_mode_is_close_to_replay_under_uncertain_delay(model: str, std_s: fl
 def test_gate_does_not_lock_the_filter_out_for_good() -> None:
     """The robot is carried 1 m away: every measurement fails the gate at first,
     then the gate opens and the filter follows it again."""
-    f = AsEkf(np.zeros(3), P0, Q, R, 5, gate_chi2=30.0)
+    f = AsEkf(np.zeros(3), P0=P0, Q=Q, R=R, horizon_steps=5, gate_chi2=30.0)
     u = np.zeros(2)
     for _ in range(50):
         f.predict(u, DT)
@@ -275,7 +281,7 @@ def test_the_baseline_ekf_is_filterpys_ekf_with_the_unicycle_model() -> None:
     x0 = np.array([0.2, -0.1, 3.0])
     ref = Reference(dim_x=3, dim_z=3)
     ref.x, ref.P, ref.Q, ref.R = x0.reshape(3, 1).copy(), P0.copy(), Q.copy(), R.copy()
-    ekf = Ekf(x0, P0, Q, R)
+    ekf = Ekf(x0, P0=P0, Q=Q, R=R)
     for k in range(3000):
         u = _u(k)
         ref.u_now = u

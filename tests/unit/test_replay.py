@@ -43,7 +43,7 @@ def test_replay_is_the_filter_rerun_over_everything_heard() -> None:
     rng = np.random.default_rng(7)
     N = 15
     x0 = np.array([0.1, -0.2, 0.3])
-    est = ReplayEkf(x0, P0, Q, R, N, DT)
+    est = ReplayEkf(x0, P0=P0, Q=Q, R=R, horizon_steps=N, dt_s=DT)
     truth = x0.copy()
     poses = [truth.copy()]
     us: list[np.ndarray] = []
