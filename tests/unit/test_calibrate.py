@@ -1,6 +1,7 @@
 """tp-calibrate in process, in simulated time: it recovers a plant's known lag,
-gains, E_d and E_b, on a quiet floor and on the default (disturbed, slipping)
-one, and its file loads through ``[estimator] calibration``.
+gains, E_d and E_b on a quiet floor (on the default, disturbed and slipping one:
+tests/soak/test_calibration_soak.py), and its file loads through
+``[estimator] calibration``.
 
 "Within 10 %" of E_d and E_b is of the error itself (as in test_umbmark.py):
 ``|E_est - E_true| <= 0.1 |E_true - 1|``.
@@ -68,23 +69,6 @@ def test_calibration_recovers_the_known_plant(known: tuple[RunConfig, Calibratio
     # A quiet floor leaves little unexplained: a few mm/s per tick.
     assert 0 < cal.response.linear_residual_std_mps < 0.02
     assert cal.noise.q_xy_m2_per_s > 0 and cal.noise.q_yaw_rad2_per_s > 0
-
-
-def test_calibration_of_the_default_robot_is_within_10_percent() -> None:
-    # The default config as it is: the beam plant's lagging wheels, small tyres,
-    # the floor's disturbance and the wheels' slip. One run each way on a 2 m
-    # square and one step test keep it to seconds; a small square is also the
-    # better one here (the slip's random walk grows faster with the side than
-    # the return errors do): over seeds 1 to 8 this reads E_b within 7.5 %, E_d
-    # within 3.2 % and the lag within 8.5 %, and the default seed 2.8 %, 3.2 %
-    # and 2.6 %.
-    cfg = load_config()
-    assert cfg.remote.plant == "beam" and cfg.remote.plant_config.disturbance_speed_rel > 0
-    cal = calibrate(cfg, runs=1, side_m=2.0, repeats=1)
-    truth = true_values(cfg)
-    assert relative_error(cal.umbmark.estimate.e_b, truth["e_b"]) <= 0.1
-    assert relative_error(cal.umbmark.estimate.e_d, truth["e_d"]) <= 0.1
-    assert cal.response.lag_s == pytest.approx(truth["lag_s"], rel=0.1)
 
 
 def test_the_fit_recovers_a_synthetic_first_order_response() -> None:

@@ -289,10 +289,11 @@ def test_estop_rules_hold_through_any_reordering(robot: RobotConfig) -> None:
 
 
 def test_per_sender_state_stays_bounded(robot: RobotConfig) -> None:
-    """Floods of 100k sender ids (commands, CLEARs, ENGAGEs) leave memory bounded,
-    and forgetting senders never releases the latch."""
+    """Floods of 10k sender ids (commands, CLEARs, ENGAGEs; 150 times the
+    :data:`MAX_SENDERS` kept) leave memory bounded, and forgetting senders never
+    releases the latch."""
     gate, _ = _gate(robot)
-    n = 100_000
+    n = 10_000
     tracemalloc.start()
     try:
         for k in range(2_000):  # warm up the allocator and the maps
@@ -307,7 +308,9 @@ def test_per_sender_state_stays_bounded(robot: RobotConfig) -> None:
     finally:
         tracemalloc.stop()
     assert gate.senders_tracked <= 3 * MAX_SENDERS
-    assert after - before < 256 * 1024, after - before  # unbounded, it grows by ~40 MB
+    # Bounded, the traced memory moves by about 20 kB either way; kept per sender
+    # (even one small int each, 28 B), it grows by 280 kB or more (~4 MB unbounded).
+    assert after - before < 64 * 1024, after - before
     # Most holders were forgotten; a CLEAR older than any of them still releases nothing.
     assert gate.estopped
     assert not gate.estop(EStop(1, NOW_NS + n // 2, False, "op"), NOW_NS)

@@ -1,4 +1,5 @@
-"""UMBMark: the error model, its inversion, and the errors recovered from the real sim.
+"""UMBMark: the error model, its inversion, and the driver on the real sim (the
+errors recovered from full square runs: tests/soak/test_calibration_soak.py).
 
 "Within 10 %" is of the error itself: ``|E_est - E_true| <= 0.1 |E_true - 1|`` for
 both E_d and E_b (:func:`remote_site.umbmark.relative_error`).
@@ -6,7 +7,6 @@ both E_d and E_b (:func:`remote_site.umbmark.relative_error`).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -20,7 +20,6 @@ from remote_site.umbmark import (
     first_order_errors,
     geometry,
     relative_error,
-    run_umbmark,
     solve_errors,
     square_return,
 )
@@ -90,29 +89,6 @@ def test_first_order_is_not_good_enough_for_this_robot(cfg: RunConfig) -> None:
     ccw = square_return(truth, SIDE_M, clockwise=False)
     first = geometry(first_order_errors(cw, ccw, SIDE_M), SIDE_M, cfg.robot)
     assert relative_error(first.e_b, 1.005) > 0.1
-
-
-def test_umbmark_recovers_the_simulated_errors(cfg: RunConfig) -> None:
-    # The real algorithm on the real sim with the default errors and slip; two
-    # runs each way instead of five to keep the test short (the runs differ by
-    # the slip only, a few millimetres).
-    result = run_umbmark(cfg, runs=2, side_m=SIDE_M)
-    rc = cfg.remote
-    assert relative_error(result.estimate.e_d, rc.wheel_diameter_ratio) <= 0.1
-    assert relative_error(result.estimate.e_b, rc.wheelbase_scale) <= 0.1
-    # The clusters sit where the model says, and the runs differ only a little.
-    assert result.e_max_syst_m > 0.3
-    spread = max(math.dist(p, result.cg_cw_m) for p in result.cw_m)
-    assert spread < 0.05
-
-
-def test_umbmark_recovers_errors_of_the_other_sign(cfg: RunConfig) -> None:
-    remote = dataclasses.replace(
-        cfg.remote, wheel_diameter_ratio=0.997, wheelbase_scale=0.99, wheel_slip_std=0.0
-    )
-    result = run_umbmark(dataclasses.replace(cfg, remote=remote), runs=1, side_m=SIDE_M)
-    assert relative_error(result.estimate.e_d, 0.997) <= 0.1
-    assert relative_error(result.estimate.e_b, 0.99) <= 0.1
 
 
 def _legs_and_turn(cfg: RunConfig, lag_s: float) -> tuple[float, float, tuple[float, float]]:
