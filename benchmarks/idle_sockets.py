@@ -294,8 +294,8 @@ def reflood_trials(
     times: list[float] = []
     t0 = time.monotonic()
     try:
-        while (start := t0 + len(times) * REFLOOD_ATTEMPT_S) < t0 + for_s:
-            time.sleep(max(0.0, start - time.monotonic()))
+        while time.monotonic() - t0 < for_s:
+            time.sleep(max(0.0, t0 + len(times) * REFLOOD_ATTEMPT_S - time.monotonic()))
             times.append(time_to_round_trip(router, deadline_s))
     finally:
         stop.set()
