@@ -4,6 +4,7 @@ the EKF on late data by the margins the estimator issue asks for."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -190,9 +191,18 @@ def test_online_pmf_learns_and_follows_a_changing_delay() -> None:
     assert abs(float(np.arange(101) @ pmf.pmf) - 20) < 1.0
 
 
-def _raster_errors(
-    delay_model: str, mean_s: float, std_s: float, pmf_source: str = "model"
-) -> dict[str, float]:
+#: The estimators of the raster runs; only ``asekf_pmf`` reads ``pmf_source``.
+RASTER_NAMES = ("ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning")
+
+
+@functools.cache
+def _raster_error(
+    delay_model: str, mean_s: float, std_s: float, pmf_source: str, name: str
+) -> float:
+    """One estimator's RMSE (mm) on the raster run with this delay. Each is run
+    on its own and kept: an estimator gives the same estimates alone or with the
+    others (tests/unit/test_experiment.py), and tests that share a run (the gamma
+    delay's replay) compute it once."""
     cfg = load_config()
     cfg = dataclasses.replace(
         cfg, estimator=dataclasses.replace(cfg.estimator, pmf_source=pmf_source)
@@ -202,10 +212,23 @@ def _raster_errors(
     traj = simulate_trajectory(path.commands[:9000], DT, rng)
     delay = make_delay(delay_model, mean_s, std_s)
     arrivals = late_measurements(traj, delay, rng)
-    names = ["ekf", "asekf", "asekf_pmf", "replay", "dead_reckoning"]
-    est = make_estimators(cfg.estimator, traj.truth[0], DT, delay.cdf, names)
+    est = make_estimators(cfg.estimator, traj.truth[0], DT, delay.cdf, [name])
     tracks = run_estimators(est, traj, arrivals)
-    return {n: pose_errors(tracks[n], traj.truth)["rmse_mm"] for n in names}
+    return float(pose_errors(tracks[name], traj.truth)["rmse_mm"])
+
+
+def _raster_errors(
+    delay_model: str,
+    mean_s: float,
+    std_s: float,
+    pmf_source: str = "model",
+    names: tuple[str, ...] = RASTER_NAMES,
+) -> dict[str, float]:
+    """The RMSE (mm) of each of ``names`` on the raster run with this delay."""
+    return {
+        n: _raster_error(delay_model, mean_s, std_s, pmf_source if n == "asekf_pmf" else "model", n)
+        for n in names
+    }
 
 
 @pytest.fixture(scope="module")
@@ -223,7 +246,7 @@ def test_known_lag_asekf_matches_replay_and_beats_ekf(certain: dict[str, float])
 
 @pytest.mark.parametrize(("model", "std_s"), [("gamma", 0.02), ("gaussian", 0.01)])
 def test_pmf_mode_is_close_to_replay_under_uncertain_delay(model: str, std_s: float) -> None:
-    e = _raster_errors(model, 0.1, std_s)
+    e = _raster_errors(model, 0.1, std_s, names=("ekf", "asekf", "asekf_pmf", "replay"))
     assert e["asekf_pmf"] <= 1.2 * e["replay"], e
     assert e["asekf"] < 0.15 * e["ekf"], e
     assert math.isfinite(e["asekf_pmf"])
@@ -247,7 +270,7 @@ def test_gate_does_not_lock_the_filter_out_for_good() -> None:
 
 def test_pmf_learned_online_is_as_good_as_the_model() -> None:
     """The delay model unknown: the pmf is learned from stamped arrivals."""
-    e = _raster_errors("gamma", 0.1, 0.02, pmf_source="online")
+    e = _raster_errors("gamma", 0.1, 0.02, pmf_source="online", names=("asekf_pmf", "replay"))
     assert e["asekf_pmf"] <= 1.2 * e["replay"], e
 
 
