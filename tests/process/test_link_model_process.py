@@ -30,6 +30,11 @@ SEED = 2026
 #: (37.5 ms at the cap of BANDWIDTH: the frames queue up), the others poses.
 N, PERIOD_S, FRAME_BYTES, POSE_BYTES = 240, 0.010, 15_000, 80
 BANDWIDTH = 400_000.0
+#: Messages whose copies are not timed: the channel declares its publisher for a
+#: key when the first message on it arrives, which holds back the messages
+#: behind it by up to tens of milliseconds. They are lost and duplicated as
+#: offline all the same.
+WARMUP = 20
 #: Margin on top of the live run's own errors (s): its release error and the
 #: slowest trip of a probe through the two Zenoh hops, both measured in the run.
 MARGIN_S = 5e-3
@@ -148,6 +153,7 @@ def test_offline_and_live_links_deliver_the_same_copies_at_the_same_times(
                 got.wait(0.1)
             live_now = list(live)
             hops_s = [probes_rx[i] - t for i, t in enumerate(probes_tx) if i in probes_rx]
+            hops_s = hops_s[WARMUP:] if len(hops_s) == N else []
         sub.undeclare()
         stats.undeclare()
         probe_sub.undeclare()
@@ -175,10 +181,11 @@ def test_offline_and_live_links_deliver_the_same_copies_at_the_same_times(
     assert 0.05 * N < lost < 0.3 * N and dup > 0.15 * len(off)
 
     # Each copy delivered at the offline time, within the scheduling error.
-    assert len(hops_s) == N
+    assert hops_s, "a probe was lost"
     # A copy's two hops are each at most a probe's slowest trip (which has both).
     tol_s = sched_err_s + 2 * max(hops_s) + MARGIN_S
-    dev = np.array([tl - to for i in off for tl, to in zip(on_live[i], off[i], strict=True)])
+    timed = sorted(i for i in off if i >= WARMUP)
+    dev = np.array([tl - to for i in timed for tl, to in zip(on_live[i], off[i], strict=True)])
     print(f"reorder={reorder}: {len(offline)} copies ({lost} lost, {dup} duplicated); "
           f"live - offline: median {np.median(dev) * 1e3:.2f} ms, "
           f"min {dev.min() * 1e3:.2f} ms, max {dev.max() * 1e3:.2f} ms; channel's release "
@@ -192,8 +199,9 @@ def test_offline_and_live_links_deliver_the_same_copies_at_the_same_times(
     seen: dict[int, int] = defaultdict(int)
     order = []
     for i, _ in sorted(live_now, key=lambda e: e[1]):
-        order.append(off[i][seen[i]])
-        seen[i] += 1
+        if i >= WARMUP:
+            order.append(off[i][seen[i]])
+            seen[i] += 1
     running = -np.inf
     for t in order:
         assert t >= running - tol_s
