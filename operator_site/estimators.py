@@ -102,6 +102,10 @@ class EstimatorEntry:
     #: It predicts with the nominal kinematics and so takes ``[estimator]
     #: command_gains`` (the dynamics filters have gains of their own).
     kinematic: bool = False
+    #: Cheap enough for a live operator at 500 Hz beside the robot and the channel
+    #: on a 2-core machine (the lab's live runs); the pmf mode and the replays
+    #: (each a pass over its history per measurement) are compared offline.
+    live: bool = False
 
 
 def _measured(b: Build) -> Estimator:
@@ -152,15 +156,19 @@ def _replay_dyn(b: Build) -> Estimator:
 #: The estimators a run may compare, by their name in ``[estimator] run``: the
 #: one table the loader's callers, the display, the console and the lab read.
 ESTIMATORS: dict[str, EstimatorEntry] = {
-    "measured": EstimatorEntry(_measured, "delayed measurement", "delayed", (230, 70, 60)),
-    "ekf": EstimatorEntry(_ekf, "EKF (baseline)", "EKF", (240, 170, 30), kinematic=True),
-    "asekf": EstimatorEntry(_asekf, "AS-EKF (now)", "AS-EKF", (60, 130, 240), kinematic=True),
+    "measured": EstimatorEntry(
+        _measured, "delayed measurement", "delayed", (230, 70, 60), live=True
+    ),
+    "ekf": EstimatorEntry(_ekf, "EKF (baseline)", "EKF", (240, 170, 30), kinematic=True, live=True),
+    "asekf": EstimatorEntry(
+        _asekf, "AS-EKF (now)", "AS-EKF", (60, 130, 240), kinematic=True, live=True
+    ),
     "asekf_pmf": EstimatorEntry(
         _asekf_pmf, "AS-EKF, lag pmf", "AS-EKF pmf", (150, 90, 230), kinematic=True
     ),
     "replay": EstimatorEntry(_replay, "replay EKF", "replay", (230, 230, 230), kinematic=True),
     "dead_reckoning": EstimatorEntry(
-        _dead_reckoning, "dead reckoning", "dead reck.", (120, 120, 120), kinematic=True
+        _dead_reckoning, "dead reckoning", "dead reck.", (120, 120, 120), kinematic=True, live=True
     ),
     "asekf_dyn": EstimatorEntry(_asekf_dyn, "AS-EKF, dynamics", "AS-EKF dyn", (31, 119, 180)),
     "replay_dyn": EstimatorEntry(_replay_dyn, "replay, dynamics", "replay dyn", (170, 170, 120)),

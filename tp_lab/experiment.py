@@ -80,10 +80,9 @@ from tp_lab.offline import (
 #: Names used in the printed Table 1 and the figures (the estimators' registry).
 LABELS = {n: e.short_label for n, e in ESTIMATORS.items()}
 METRICS = ("rmse_mm", "mean_mm", "max_mm", "heading_rmse_deg")
-#: The estimators a live operator runs at 500 Hz beside the robot and the channel
-#: on a 2-core machine; the pmf mode and replay (each a pass over its history
-#: per measurement) are compared offline, where time is not real.
-LIVE_ESTIMATORS = ("measured", "ekf", "asekf", "dead_reckoning")
+#: The estimators a live operator runs (their registry's ``live`` flag); the
+#: others are compared offline, where time is not real.
+LIVE_ESTIMATORS = tuple(n for n, e in ESTIMATORS.items() if e.live)
 
 
 @dataclass(frozen=True)
