@@ -77,13 +77,14 @@ def simulated_link(
     return SimulatedLink(Impairer(_plain_link(), rng, delay=link, loss=loss))
 
 
-def robot_gate(cfg: RunConfig) -> CommandGate:
+def robot_gate(cfg: RunConfig, bad: BadMessages | None = None) -> CommandGate:
     """The robot's own command gate as the robot builds it from ``cfg``: the
-    driver's limits, the watchdog and the age check of ``[remote]``."""
+    driver's limits, the watchdog and the age check of ``[remote]``; refused
+    commands are counted in ``bad`` (a counter of its own if not given)."""
     return CommandGate(
         cfg.robot,
         cfg.remote.watchdog_timeout_s,
-        BadMessages(log),
+        BadMessages(log) if bad is None else bad,
         cfg.remote.max_command_age_s,
     )
 

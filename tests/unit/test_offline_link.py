@@ -6,6 +6,7 @@ does live, and the results stay deterministic for a seed."""
 from __future__ import annotations
 
 import itertools
+import logging
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from channel.scheduler import ReleaseQueue
 from tp_common.config import LinkConfig, RunConfig, parse_config
 from tp_common.model.delays import make_delay
 from tp_common.trajectory import Trajectory
+from tp_common.wire import BadMessages
 from tp_lab.offline import (
     applied_commands,
     late_measurements,
@@ -133,11 +135,12 @@ def test_reordered_and_duplicated_commands_never_take_the_robot_back_to_an_older
     cfg = _cfg(uplink={"delay": {"model": "gamma", "mean_s": 0.05, "std_s": 0.03},
                        "duplicate_prob": 0.3, "reorder": True})  # fmt: skip
     sent = np.column_stack([np.linspace(0, 0.5, 2000), np.zeros(2000)])
-    gate = robot_gate(cfg)
+    bad = BadMessages(logging.getLogger("test"))
+    gate = robot_gate(cfg, bad)
     _, seqs = applied_commands(sent, DT, cfg.channel.uplink, np.random.default_rng(2), gate)
     assert np.all(np.diff(seqs) >= 0) and seqs[-1] > 1900
     # The gate refused the overtaken and duplicated copies, and said why.
-    assert gate._bad.counts[("cmd_vel", "out of order")] > 500
+    assert bad.counts[("cmd_vel", "out of order")] > 500
 
 
 def test_a_silent_uplink_trips_the_robots_watchdog_offline_as_live() -> None:
