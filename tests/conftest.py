@@ -26,6 +26,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from threadpoolctl import threadpool_limits
 
 from tp_common import certs
 from tp_common.config import RunConfig, load_config
@@ -37,6 +38,14 @@ _HERE = Path(__file__).resolve().parent
 for _layer in reversed(LAYERS):
     if str(_HERE / _layer) not in sys.path:
         sys.path.insert(0, str(_HERE / _layer))
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """The tests run the numerics as the processes do (``tp_common/cli.py``): on
+    one BLAS thread. With two, the estimator's small updates spin BLAS workers
+    against each other and every other process of a shared 2-core machine: the
+    unit layer's pmf comparisons took 14-19 s each so, instead of 4."""
+    threadpool_limits(1)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
