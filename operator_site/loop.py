@@ -402,10 +402,12 @@ class OperatorLoop:
         delay_cdf = self._delay_cdf = cfg.channel.downlink.delay.build().cdf
         #: The display mode the source steers on, and the estimator it draws
         #: (run whether or not it is compared).
-        self.display = DISPLAYS[source.display] if source.display is not None else None
+        self.display_mode = (
+            DISPLAYS[source.display_mode] if source.display_mode is not None else None
+        )
         names = tuple(cfg.estimator.run)
-        if self.display is not None and self.display.estimator not in names:
-            names += (self.display.estimator,)
+        if self.display_mode is not None and self.display_mode.estimator not in names:
+            names += (self.display_mode.estimator,)
         self.estimators: dict[str, Estimator] = make_estimators(
             cfg.estimator, self.x0, self.dt_s, delay_cdf, names, jitter_s=LOOP_JITTER_S
         )
@@ -622,7 +624,7 @@ class OperatorLoop:
             return None
         source = self.source
         commanding = self._commanding = not self.link.robot_gone and not source.done
-        if send and commanding and self.display is not None:
+        if send and commanding and self.display_mode is not None:
             # A source that steers on a pose sees its display as it is now.
             self.shown = self._shown(tick)
         shown = self.shown
@@ -643,7 +645,7 @@ class OperatorLoop:
     def _shown(self, tick: int) -> Shown:
         """What the source's display shows in ``tick``, before its command
         (:mod:`operator_site.shown`)."""
-        d = self.display
+        d = self.display_mode
         assert d is not None
         est = self.estimators[d.estimator]
         x = est.x

@@ -48,7 +48,7 @@ class Shown:
 
 
 @dataclass(frozen=True)
-class Display:
+class DisplayMode:
     """A display mode: the estimator whose state it draws, whether it rolls it
     forward to where the command sent now lands, and whether it is a picture
     of the past (the newest delayed pose) rather than an estimate of now; its
@@ -63,12 +63,12 @@ class Display:
 
 
 #: The display modes an operator model can steer on (``[operator.task] display``).
-DISPLAYS: dict[str, Display] = {
-    "delayed": Display("measured", "delayed pose", of_the_past=True),
-    "ekf": Display("ekf", "EKF (baseline)"),
-    "asekf": Display("asekf", "AS-EKF (now)"),
-    "asekf_dyn": Display("asekf_dyn", "AS-EKF, dynamics"),
-    "landing": Display("asekf", "command lands here", landing=True, colour=(0, 220, 230)),
+DISPLAYS: dict[str, DisplayMode] = {
+    "delayed": DisplayMode("measured", "delayed pose", of_the_past=True),
+    "ekf": DisplayMode("ekf", "EKF (baseline)"),
+    "asekf": DisplayMode("asekf", "AS-EKF (now)"),
+    "asekf_dyn": DisplayMode("asekf_dyn", "AS-EKF, dynamics"),
+    "landing": DisplayMode("asekf", "command lands here", landing=True, colour=(0, 220, 230)),
 }
 
 
@@ -118,7 +118,7 @@ def unseen_motion_m(applied: np.ndarray, dt_s: float, half_length_m: float) -> f
 __all__ = [
     "DISPLAYS",
     "TRUTH_COLOUR",
-    "Display",
+    "DisplayMode",
     "Shown",
     "check_display",
     "covariance_uncertainty_m",

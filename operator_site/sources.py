@@ -63,7 +63,7 @@ class CommandSource(Protocol):
     name: str
     #: The display mode it steers on (:data:`operator_site.shown.DISPLAYS`);
     #: None: it steers on no pose.
-    display: str | None
+    display_mode: str | None
 
     def next(self, pose: np.ndarray, shown: Shown | None = None) -> tuple[float, float]:
         """The command (linear m/s, angular rad/s) of the next tick; ``pose`` (3,)
@@ -84,7 +84,7 @@ class CommandSource(Protocol):
 class PathSource:
     """A planned path, one command per tick; pausing does not skip any of it."""
 
-    display: str | None = None
+    display_mode: str | None = None
 
     def __init__(self, path: PlannedPath, name: str = "raster") -> None:
         self.name = name
@@ -119,7 +119,7 @@ class WaypointSource:
 
     name = "waypoints"
     #: It steers on the pose where the command sent now takes effect.
-    display: str | None = "landing"
+    display_mode: str | None = "landing"
 
     def __init__(
         self,
@@ -217,7 +217,7 @@ class KeyboardSource:
     """
 
     name = "keyboard"
-    display: str | None = None
+    display_mode: str | None = None
 
     def __init__(
         self,
@@ -344,7 +344,7 @@ class WebSource:
     """
 
     name = "web"
-    display: str | None = None
+    display_mode: str | None = None
 
     def __init__(
         self,
@@ -461,7 +461,7 @@ class EStopHold:
     def __init__(self, inner: CommandSource) -> None:
         self.inner = inner
         self.name = inner.name
-        self.display = inner.display
+        self.display_mode = inner.display_mode
         #: "running", "engaged" or "cleared" (waiting for :meth:`resume`).
         self.state = "running"
 
@@ -539,7 +539,7 @@ class PursuitDriver:
         timeout_s: float,
         corner_m: float = 0.3,
     ) -> None:
-        self.display: str | None = display
+        self.display_mode: str | None = display
         self.waypoints = np.asarray(waypoints, dtype=float)
         self.index = 0
         self.reaction_time_s = reaction_time_s

@@ -200,7 +200,7 @@ def test_every_command_source_and_display_mode_is_registered() -> None:
     cfg = parse_config({"operator": {"source": "move_and_wait",
                                      "task": {"file": "config/tasks/stop.toml"}}})  # fmt: skip
     src = make_source(cfg.operator, cfg.robot, cfg.operator.command_dt_s)
-    assert isinstance(src, MoveAndWaitDriver) and src.display == "landing"
+    assert isinstance(src, MoveAndWaitDriver) and src.display_mode == "landing"
 
 
 # -- the operator models on a synthetic plant ------------------------------------------------
