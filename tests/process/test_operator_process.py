@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import start, write_config, zenoh_client
+from conftest import start, wait_until, write_config, zenoh_client
 from test_operator_loopback import _entities
 
 from estimator import motion
@@ -200,8 +200,16 @@ def test_faults_feedback_lost_and_robot_gone(
         operator = start("operator_site", "--config", cfg)
         procs.append(operator)
         log = LineWatcher(operator.stderr)
-        log.wait_for("driving with the raster source", 0.0, 60)
-        time.sleep(2.0)
+        t_drive = log.wait_for("driving with the raster source", 0.0, 60)
+        # Under way: the operator's commands (50 Hz) and the robot's truth flow.
+        wait_until(
+            lambda: (
+                len(probe.commands_between(t_drive, time.monotonic())) >= 50
+                and probe.truth_since(t_drive)
+            ),
+            30,
+            "the operator's commands and the robot's truth",
+        )
         # The downlink drops everything for 0.5 s.
         t_cut = time.monotonic()
         _query_channel(session, {"downlink": {"loss": {"model": "bernoulli", "prob": 1.0}}})
@@ -212,14 +220,18 @@ def test_faults_feedback_lost_and_robot_gone(
         time.sleep(0.5)
         t_fix = time.monotonic()
         _query_channel(session, {"downlink": {"loss": {"model": "none"}}})
-        log.wait_for("feedback back", t_fix, 5)
-        time.sleep(1.0)
+        t_fb = log.wait_for("feedback back", t_fix, 5)
+        wait_until(
+            lambda: len(probe.commands_between(t_fb, time.monotonic())) >= 25,
+            10,
+            "commands after the feedback came back",
+        )
         # The robot dies.
         t_kill = time.monotonic()
         remote.send_signal(signal.SIGKILL)
         remote.wait()
         t_gone = log.wait_for("the robot is gone", t_kill, 5)
-        time.sleep(1.0)
+        time.sleep(1.0)  # the interval measured: a second of the operator's commands
         zero_window = probe.commands_between(t_gone + 0.01, time.monotonic())
         assert len(zero_window) > 40  # 1 s of commands at 50 Hz, still sent
         assert all(v == 0.0 and w == 0.0 for v, w in zero_window)
@@ -238,10 +250,9 @@ def test_faults_feedback_lost_and_robot_gone(
             timeout=60,
         )
         assert cleared.returncode == 0, cleared.stderr
-        deadline = time.monotonic() + 10
-        while _travelled(probe.truth_since(t_back)) < 0.05:  # the new robot drives on
-            assert time.monotonic() < deadline, probe.last_truth()
-            time.sleep(0.1)
+        wait_until(
+            lambda: _travelled(probe.truth_since(t_back)) >= 0.05, 10, "the new robot to drive on"
+        )
         moving = probe.commands_between(t_back, time.monotonic())
         assert any(abs(v) > 0.05 or abs(w) > 0.05 for v, w in moving)
         operator.send_signal(signal.SIGINT)
@@ -310,18 +321,27 @@ angular_radps = 0.5
             time.sleep(0.1)
         start_x = probe.last_truth().x
         keys("i")
-        time.sleep(2.0)
+        time.sleep(2.0)  # the interval measured: 2 s of driving
         moved = probe.last_truth()
         assert moved.x - start_x > 0.3, (moved, pane())  # 0.3 m/s for ~2 s
         assert "command: (+0.30 m/s, +0.00 rad/s)" in pane()
+        t_k = time.monotonic()
         keys("k")
-        time.sleep(1.0)
+
+        def at_rest() -> bool:
+            """The zero command went out and the robot moved < 1 mm in 0.2 s."""
+            now = time.monotonic()
+            zero = any(v == 0.0 and w == 0.0 for v, w in probe.commands_between(t_k, now))
+            recent = probe.truth_since(now - 0.2)
+            return zero and len(recent) > 1 and _travelled(recent) < 0.001
+
+        wait_until(at_rest, 10, "the robot to stop")
         stopped = probe.last_truth().x
-        time.sleep(0.5)
+        time.sleep(0.5)  # the interval measured: it stays stopped
         assert abs(probe.last_truth().x - stopped) < 0.005  # stopped
         yaw0 = probe.last_truth().yaw
         keys("j")
-        time.sleep(1.5)
+        time.sleep(1.5)  # the interval measured: 1.5 s of turning
         assert motion.wrap_angle(probe.last_truth().yaw - yaw0) > 0.3  # turning left
         keys("k")
         keys("C-c")
