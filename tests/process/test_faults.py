@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from conftest import start, write_config, zenoh_client
+from conftest import start, wait_until, write_config, zenoh_client
 from test_operator_process import LineWatcher, _query_channel
 
 from tp_common.config import load_config
@@ -188,19 +188,19 @@ def test_kill_channel_robot_stops_operator_told_loop_recovers(
     try:
         truth = TruthProbe(session)
         operator, log = _operator(cfg, procs)
-        time.sleep(3.5)
+        time.sleep(3.5)  # the interval measured: the steady error before the outage
         t_kill = time.monotonic()
         channel.send_signal(signal.SIGKILL)
         channel.wait()
         t_lost = log.wait_for("feedback lost", t_kill, 5)
-        time.sleep(1.5)
+        wait_until(lambda: truth.stopped_at(t_kill) is not None, 10, "the robot at rest")
         stopped = _assert_stopped(truth, t_kill)
         # The target is 100 ms; the bound leaves room for a loaded 2-core machine.
         assert t_lost - t_kill < 0.25, t_lost - t_kill
         channel2 = start("channel", "--config", cfg)
         procs.append(channel2)
         t_back = log.wait_for("feedback back", time.monotonic(), 30)
-        time.sleep(2.0)
+        time.sleep(2.0)  # the interval measured: the recovery window is 1-1.5 s after
         assert truth.moved_since(t_back + 0.5) > 0.02  # driving again (at rest: < 1 mm)
         _stop_operator(operator, log)
     finally:
@@ -223,17 +223,18 @@ def test_kill_operator_robot_stops_and_a_new_operator_drives(
     session = zenoh_client(endpoint)
     try:
         truth = TruthProbe(session)
+        t_start = time.monotonic()
         operator, _ = _operator(cfg, procs)
-        time.sleep(2.0)
+        wait_until(lambda: truth.moved_since(t_start) > 0.1, 30, "the robot to drive its path")
         t_kill = time.monotonic()
         operator.send_signal(signal.SIGKILL)
         operator.wait()
-        time.sleep(1.5)
+        wait_until(lambda: truth.stopped_at(t_kill) is not None, 10, "the robot at rest")
         _assert_stopped(truth, t_kill)
         # A new operator (a new sender) is obeyed at once.
         operator2, log2 = _operator(cfg, procs)
         t_drive = time.monotonic()
-        time.sleep(2.0)
+        time.sleep(2.0)  # the interval measured: 2 s of the new operator's path
         assert truth.moved_since(t_drive) > 0.2
         _stop_operator(operator2, log2)
     finally:
@@ -252,6 +253,7 @@ def test_burst_loss_30_percent_for_5_s_degrades_and_recovers(
     burst = {"model": "gilbert_elliott", "p": 0.006, "r": 0.014, "h": 0.0, "k": 1.0}
     try:
         operator, log = _operator(cfg, procs)
+        # The intervals measured: 3 s steady, 5 s of bursts, 2.5 s of recovery.
         time.sleep(3.0)
         for loss in (burst, {"model": "none"}):
             _query_channel(session, {"uplink": {"loss": loss}, "downlink": {"loss": loss}})
