@@ -45,7 +45,7 @@ one run.
 
 Printed per router, N and phase: median, p99 and max time to the round trip,
 failures (trials that reached the deadline) and the ratio of the median to the
-N = 0 baseline. For each TLS router, last, **relay**: what the router costs per
+N = 0 baseline. For each router, first, **relay**: what the router costs per
 message (its CPU time, and the latency from a put to its subscriber through it)
 at ``--relay-rate`` messages a second; the front's cost is its row against
 ``tls-direct``'s.
@@ -403,6 +403,17 @@ def run(variant: str, limits: str, plan: Plan, tmp: Path) -> dict[str, object]:
         echo = _echo(router)
         base: float | None = None
         print(f"{variant} router, {limits} limits ({router.endpoint}):", flush=True)
+        if plan.relay_rate_hz > 0:  # first: on a router no flood has touched yet
+            cpu_per_msg_s, lat = relay_cost(router, plan.relay_rate_hz, plan.relay_s)
+            a = np.array(lat) * 1e3
+            print(
+                f"  {'relay':22s} {f'{plan.relay_rate_hz:g}/s':10s} router CPU "
+                f"{cpu_per_msg_s * 1e6:.0f} us/message ({cpu_per_msg_s * plan.relay_rate_hz:.1%}"
+                f" of a core); latency median {np.median(a):.2f} ms  p99 "
+                f"{np.percentile(a, 99):.2f} ms  ({len(a)} messages)",
+                flush=True,
+            )
+            out["relay"] = {"cpu_per_message_s": cpu_per_msg_s, "latency_s": lat}
         for n in plan.counts:
             flood = Flood(router.port, n)
             time.sleep(0.5)
@@ -445,17 +456,6 @@ def run(variant: str, limits: str, plan: Plan, tmp: Path) -> dict[str, object]:
                 "router_rss_mb": rss_mb,
                 "recovered_s": recovered,
             }
-        if plan.relay_rate_hz > 0:
-            cpu_per_msg_s, lat = relay_cost(router, plan.relay_rate_hz, plan.relay_s)
-            a = np.array(lat) * 1e3
-            print(
-                f"  {'relay':22s} {f'{plan.relay_rate_hz:g}/s':10s} router CPU "
-                f"{cpu_per_msg_s * 1e6:.0f} us/message ({cpu_per_msg_s * plan.relay_rate_hz:.1%}"
-                f" of a core); latency median {np.median(a):.2f} ms  p99 "
-                f"{np.percentile(a, 99):.2f} ms  ({len(a)} messages)",
-                flush=True,
-            )
-            out["relay"] = {"cpu_per_message_s": cpu_per_msg_s, "latency_s": lat}
         back = []
         for _ in range(plan.trials):
             router, took_s = reconnect_s(variant, configs, router, plan.outage_s, deadline)
