@@ -456,6 +456,12 @@ def run(variant: str, limits: str, plan: Plan, tmp: Path) -> dict[str, object]:
                 "router_rss_mb": rss_mb,
                 "recovered_s": recovered,
             }
+        if time_to_round_trip(router, deadline) >= deadline:
+            # Still locked out (Zenoh's TLS listener after a long reflood): the
+            # reconnection is measured on a fresh router.
+            router.proc.kill()
+            router.proc.wait()
+            router = _start_router(variant, configs)
         back = []
         for _ in range(plan.trials):
             router, took_s = reconnect_s(variant, configs, router, plan.outage_s, deadline)
