@@ -221,8 +221,8 @@ def _parse_scenarios(
                 # replaces the one below it whole, in both).
                 cfg = with_task_room(parse_config(over, default=base_table))
                 check_horizon(cfg)  # the offline estimators' horizon
-            except ConfigError as exc:
                 check_names(cfg)  # the operator's registries: the loader has no lists
+            except ConfigError as exc:
                 raise ConfigError(f"scenario.{sname}.{exc.key}", exc.value, exc.reason) from None
             label = label0
             if value is not None:

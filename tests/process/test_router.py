@@ -197,7 +197,7 @@ def test_router_bad_endpoint_is_one_clear_line() -> None:
 @pytest.mark.parametrize(
     ("text", "expected"),
     [
-        (None, "file not found"),
+        (None, "No such file or directory"),
         ("{ mode: ", "line 1, column 9: expected array"),
         (
             '{ transport: { link: { tls: { root_ca_certificate: "/nonexistent/ca.pem" } } }, '
