@@ -196,12 +196,13 @@ def serve(
             c = front.counts
             log.info(
                 "TLS front: %d connections forwarded; handshakes %d failed, %d timed out, "
-                "%d dropped as the oldest pending, %d refused over the rate",
+                "%d dropped as the oldest pending, %d refused over the rate; %.1f s of CPU",
                 c.forwarded,
                 c.failed,
                 c.timed_out,
                 c.dropped,
                 c.limited,
+                c.thread_cpu_s,
             )
         if tap is not None:
             tap.stop()

@@ -126,6 +126,8 @@ _ZENOH_DEFAULTS = {"enable_mtls": "false", "close_link_on_expiration": "false"}
 WARN_PERIOD_S = 10.0
 #: Why a handshake failed when its address, or everyone, began too many.
 RATE_LIMITED = "rate limited"
+#: Why a handshake failed when the peer left before sending a byte.
+CLOSED_FIRST = "closed before a byte"
 
 
 class FrontError(RuntimeError):
@@ -378,6 +380,8 @@ class FrontCounts:
     upstream_failed: int = 0
     closed_on_expiry: int = 0
     pending: int = 0
+    #: CPU time of the front's thread (s), as it stopped.
+    thread_cpu_s: float = 0.0
     by_reason: dict[str, int] = field(default_factory=dict)
 
 
@@ -482,10 +486,21 @@ class _Handshake:
         if self.finished:
             return
         assert self._admit is not None
-        if not self._admit():
-            self._fail(RATE_LIMITED)
+        try:
+            # The bytes themselves stay for OpenSSL; an idle socket that closes
+            # ends here, spending none of the rate.
+            first = socket.socket.recv(self.conn.sock, 1, socket.MSG_PEEK)
+        except BlockingIOError:
+            self.conn.wait_read(self._first)
             return
-        self._step()
+        except OSError:
+            first = b""
+        if not first:
+            self._fail(CLOSED_FIRST)
+        elif not self._admit():
+            self._fail(RATE_LIMITED)
+        else:
+            self._step()
 
     def _step(self) -> None:
         if self.finished:
@@ -723,6 +738,7 @@ class TlsFront:
         if loop is not None and thread is not None:
 
             def shutdown() -> None:
+                self.counts.thread_cpu_s = time.thread_time()
                 for listener in self._listeners:
                     loop.remove_reader(listener.sock.fileno())
                 for hs in [*self._pending, *self._upstreams]:

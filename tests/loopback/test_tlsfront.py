@@ -179,11 +179,15 @@ def test_handshakes_over_the_rate_are_refused_before_any_tls_work(
     front, _, port = make_front(
         FrontLimits(handshakes_per_s_per_address=0.5, handshake_burst_per_address=2)
     )
-    # Idle sockets begin no handshake: they spend none of the address's rate.
-    idle = [socket.create_connection(("127.0.0.1", port), timeout=10) for _ in range(5)]
+    # Idle sockets begin no handshake, held or closed: they spend none of the
+    # address's rate.
+    idle = [socket.create_connection(("127.0.0.1", port), timeout=10) for _ in range(10)]
+    for s in idle[5:]:
+        s.close()
     ctx = _client_ctx(ca_dir, ca_dir / "remote.pem", ca_dir / "remote-key.pem")
     try:
-        wait_until(lambda: front.counts.accepted == 5, 5, "the idle sockets accepted")
+        wait_until(lambda: front.counts.failed == 5, 5, "the closed sockets counted")
+        assert front.counts.by_reason == {"closed before a byte": 5}
         for _ in range(2):
             with _connect(port, ctx) as tls:
                 assert _echo(tls, b"ping") == b"ping"
@@ -196,7 +200,7 @@ def test_handshakes_over_the_rate_are_refused_before_any_tls_work(
                 refused = True
         assert refused
         wait_until(lambda: front.counts.limited == 1, 5, "the refusal counted")
-        assert front.counts.forwarded == 2 and front.counts.failed == 0
+        assert front.counts.forwarded == 2 and front.counts.failed == 5
     finally:
         for s in idle:
             s.close()
