@@ -1,6 +1,6 @@
 """The main job under faults (tp_lab/faults.py): the real processes, one of
 them SIGKILLed and restarted every 30 to 60 s, for ``TP_SOAK_S`` seconds (180
-by default; CI runs 600, ``benchmarks/soak_faults.py`` an hour). No process
+by default; ``benchmarks/soak_faults.py`` an hour). No process
 ends of its own, the robot never moves while latched, every recording
 verifies, the AS-EKF is back within twice its steady error 5 s after each
 restart, and memory does not grow."""
