@@ -202,7 +202,7 @@ def serve(
                 c.timed_out,
                 c.dropped,
                 c.limited,
-                c.thread_cpu_s,
+                c.cpu_s,
             )
         if tap is not None:
             tap.stop()
@@ -512,24 +512,27 @@ class LinkRegistry:
 
     def __init__(self, client_of: Callable[[str], str | None] | None = None) -> None:
         self._lock = threading.Lock()
-        self._names: LruDict[str, str] = LruDict(AUDIT_MAX_KEYS)
+        # zid -> (common name or None, the link's remote end)
+        self._links: LruDict[str, tuple[str | None, str]] = LruDict(AUDIT_MAX_KEYS)
         self._client_of = client_of
 
     def on_event(self, event: zenoh.LinkEvent) -> None:
         """Zenoh's callback for a link added or removed."""
         link = event.link
-        zid = str(link.zid)
-        who = link.auth_identifier
-        # Behind the TLS front a link comes from the front: name the client's address.
-        where = (self._client_of(link.dst) if self._client_of else None) or link.dst
-        name = f"{_printable(who)} (zid {zid}, {where})" if who else f"zid {zid} ({where})"
         with self._lock:
-            self._names.put(zid, name)
+            self._links.put(str(link.zid), (link.auth_identifier, link.dst))
 
     def identity(self, zid: str) -> str | None:
         """``CN (zid ZID, ADDRESS)`` of ``zid``'s session, or None if no link had it."""
         with self._lock:
-            return self._names.get(zid)
+            found = self._links.get(zid)
+        if found is None:
+            return None
+        who, dst = found
+        # Behind the TLS front a link comes from the front: name the client's
+        # address (asked now, not at the event: the front may tell it later).
+        where = (self._client_of(dst) if self._client_of else None) or dst
+        return f"{_printable(who)} (zid {zid}, {where})" if who else f"zid {zid} ({where})"
 
 
 def _printable(text: str, limit: int = AUDIT_KEY_CHARS) -> str:

@@ -71,13 +71,18 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import dataclasses
 import datetime
 import errno
 import functools
+import json
 import logging
 import os
+import signal
 import socket
 import ssl
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -86,10 +91,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cryptography import x509
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
 from tp_common import certs
 from tp_common.bounded import LruDict
+from tp_common.children import die_with_parent
 from tp_common.ratelimit import KeyedBuckets
 
 #: Where Zenoh's internal TLS listener binds (loopback only).
@@ -102,6 +110,9 @@ ACCEPT_BATCH = 64
 MAX_IDENTITIES = 256
 #: Most loopback connections remembered for the audit's client addresses.
 MAX_REMEMBERED = 4096
+#: How long the front's process may take to start, and to end (s).
+CHILD_START_S = 20.0
+CHILD_STOP_S = 5.0
 #: Connections the kernel queues for the front to accept (capped by net.core.somaxconn).
 LISTEN_BACKLOG = 4096
 #: The internal CA's validity (days): the router's lifetime, at most.
@@ -305,23 +316,34 @@ class InternalPki:
     it alone, and it issues that listener's certificate and one client certificate
     per identity the front forwards (its common name and its expiry)."""
 
-    def __init__(self) -> None:
-        self._ca, self._ca_key = certs.make_ca(INTERNAL_DAYS, "tp-router internal CA")
-        self._server = certs.issue(
-            "tp-router internal", (INTERNAL_HOST,), self._ca, self._ca_key, INTERNAL_DAYS
-        )
+    def __init__(self, ca_pem: bytes | None = None, ca_key_pem: bytes | None = None) -> None:
+        """A new CA, or (in the front's process) the router's, from its PEM."""
+        if ca_pem is None or ca_key_pem is None:
+            self._ca, self._ca_key = certs.make_ca(INTERNAL_DAYS, "tp-router internal CA")
+        else:
+            self._ca = x509.load_pem_x509_certificate(ca_pem)
+            key = serialization.load_pem_private_key(ca_key_pem, password=None)
+            assert isinstance(key, ec.EllipticCurvePrivateKey)
+            self._ca_key = key
         self._clients: LruDict[tuple[str, datetime.datetime | None], ssl.SSLContext] = LruDict(
             MAX_IDENTITIES
         )
         self._lock = threading.Lock()
 
+    def ca_pems(self) -> tuple[bytes, bytes]:
+        """The CA's certificate and key, as PEM (for the front's process only)."""
+        return certs.cert_pem(self._ca), certs.key_pem(self._ca_key)
+
     def listener_options(self, mtls: bool, close_on_expiry: bool) -> str:
-        """The options (after ``#``) of Zenoh's internal TLS endpoint."""
+        """The options (after ``#``) of Zenoh's internal TLS endpoint, with a new
+        certificate for it."""
 
         def b64(data: bytes) -> str:
             return base64.b64encode(data).decode("ascii")
 
-        cert, key = self._server
+        cert, key = certs.issue(
+            "tp-router internal", (INTERNAL_HOST,), self._ca, self._ca_key, INTERNAL_DAYS
+        )
         return ";".join(
             (
                 f"root_ca_certificate_base64={b64(certs.cert_pem(self._ca))}",
@@ -381,7 +403,7 @@ class FrontCounts:
     closed_on_expiry: int = 0
     pending: int = 0
     #: CPU time of the front's thread (s), as it stopped.
-    thread_cpu_s: float = 0.0
+    cpu_s: float = 0.0
     by_reason: dict[str, int] = field(default_factory=dict)
 
 
@@ -627,63 +649,43 @@ class _Listener:
     ca_expiry: datetime.datetime | None
 
 
-class TlsFront:
-    """The public TLS listeners of a router, forwarding to Zenoh's internal one.
+class FrontServer:
+    """The front's loop: accepts on ``listeners`` (listening already), does the
+    handshakes and relays to Zenoh's listener on ``INTERNAL_HOST:upstream_port``.
 
-    ``__init__`` binds the public endpoints (so an endpoint in use is an error at
-    once); :meth:`start` listens and serves them on a thread of its own,
-    forwarding to Zenoh's listener on ``INTERNAL_HOST:upstream_port``;
-    :meth:`stop` closes everything.
+    :meth:`run` serves in the calling thread until :meth:`stop`; :meth:`start`
+    serves in a thread of its own. Everything but :meth:`stop` runs in the
+    loop's thread.
 
     Parameters
     ----------
-    endpoints : the public ``tls/`` endpoints.
-    link_tls : the Zenoh config's ``transport/link/tls`` (as JSON data).
+    listeners : the public endpoints, their sockets and TLS settings.
+    pki : issues the loopback hop's client certificates.
     limits : what a pending handshake may cost.
+    upstream_port : Zenoh's internal TLS listener.
     log : where the front's lines go.
-
-    Raises
-    ------
-    FrontError
-        Bad TLS settings, mixed mutual and one-sided TLS, or an endpoint in use.
+    on_forward : told (the loopback connection's front end, the client's
+        address), both ``tls/HOST:PORT``, before a client's first byte is relayed.
     """
 
     def __init__(
         self,
-        endpoints: Sequence[str],
-        link_tls: dict[str, object],
+        listeners: Sequence[_Listener],
+        pki: InternalPki,
         limits: FrontLimits,
+        upstream_port: int,
         log: logging.Logger,
+        on_forward: Callable[[str, str], None],
     ) -> None:
         self.limits = limits
+        self.pki = pki
         self._log = log
-        self.pki = InternalPki()
-        parsed = [TlsEndpoint.parse(e) for e in endpoints]
-        settings = [ServerTls.resolve(e, link_tls, limits) for e in parsed]
-        if len({(t.mtls, t.close_on_expiry) for t in settings}) > 1:
-            # One internal listener serves them all, with one setting.
-            raise FrontError("the TLS endpoints differ in enable_mtls or close_link_on_expiration")
-        self._tls = settings[0]
-        contexts = [server_context(t) for t in settings]
-        sockets: list[socket.socket] = []
-        try:
-            for ep in parsed:
-                sockets.append(_bind(ep))
-        except FrontError:
-            for sock in sockets:
-                sock.close()
-            raise
-        self._listeners = [
-            _Listener(sock, ctx, t, _ca_expiry(t.ca_pem))
-            for sock, ctx, t in zip(sockets, contexts, settings, strict=True)
-        ]
-        #: The public endpoints as bound (a port 0 replaced by the one given).
-        self.bound = [_locator(sock.getsockname()) for sock in sockets]
+        self._listeners = list(listeners)
+        self._upstream_port = upstream_port
+        self._on_forward = on_forward
         self.counts = FrontCounts()
-        self._clients: LruDict[str, str] = LruDict(MAX_REMEMBERED)
-        self._clients_lock = threading.Lock()
-        self._upstream_port = 0
-        self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop = asyncio.new_event_loop()
+        self._loop.set_exception_handler(self._on_loop_error)
         self._thread: threading.Thread | None = None
         # Pending handshakes, oldest first, in all and by source address.
         self._pending: dict[_Handshake, str] = {}
@@ -698,61 +700,38 @@ class TlsFront:
         self._unwarned = {"dropped": 0, RATE_LIMITED: 0}
         self._last_warn_s = -WARN_PERIOD_S
 
-    def internal_endpoint(self, port: int) -> str:
-        """Zenoh's internal TLS listen endpoint on ``port``."""
-        opts = self.pki.listener_options(self._tls.mtls, self._tls.close_on_expiry)
-        return f"tls/{INTERNAL_HOST}:{port}#{opts}"
-
-    def client_of(self, locator: str) -> str | None:
-        """The client's address (``tls/HOST:PORT``) behind the loopback connection
-        whose front end is ``locator`` (a Zenoh link's ``dst``), if it is one of ours."""
-        with self._clients_lock:
-            return self._clients.get(locator)
-
-    def start(self, upstream_port: int) -> None:
-        """Listen on the public endpoints and serve them, forwarding to Zenoh on
-        ``upstream_port``.
-
-        Raises
-        ------
-        FrontError
-            An endpoint was taken since it was bound.
-        """
-        self._upstream_port = upstream_port
-        for listener, ep in zip(self._listeners, self.bound, strict=True):
-            try:
-                listener.sock.listen(LISTEN_BACKLOG)
-            except OSError as exc:
-                raise FrontError(f"cannot listen on {ep}: {exc.strerror}") from None
-        loop = asyncio.new_event_loop()
-        loop.set_exception_handler(self._on_loop_error)
-        self._loop = loop
+    def run(self) -> None:
+        """Serve in this thread until :meth:`stop`."""
         for listener in self._listeners:
-            loop.add_reader(listener.sock.fileno(), self._accept, listener)
-        self._thread = threading.Thread(target=loop.run_forever, name="tls-front", daemon=True)
+            self._loop.add_reader(listener.sock.fileno(), self._accept, listener)
+        try:
+            self._loop.run_forever()
+        finally:
+            self._loop.close()
+
+    def start(self) -> None:
+        """Serve in a thread of its own."""
+        self._thread = threading.Thread(target=self.run, name="tls-front", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
-        """Stop listening and close every connection."""
-        loop, thread = self._loop, self._thread
-        if loop is not None and thread is not None:
+        """Stop listening and close every connection (from any thread)."""
+        loop = self._loop
 
-            def shutdown() -> None:
-                self.counts.thread_cpu_s = time.thread_time()
-                for listener in self._listeners:
-                    loop.remove_reader(listener.sock.fileno())
-                for hs in [*self._pending, *self._upstreams]:
-                    hs.cancel()
-                for relay in list(self._relays):
-                    relay.close()
-                loop.stop()
+        def shutdown() -> None:
+            self.counts.cpu_s = time.thread_time()
+            for listener in self._listeners:
+                loop.remove_reader(listener.sock.fileno())
+            for hs in [*self._pending, *self._upstreams]:
+                hs.cancel()
+            for relay in list(self._relays):
+                relay.close()
+            loop.stop()
 
+        if not loop.is_closed():
             loop.call_soon_threadsafe(shutdown)
-            thread.join(5.0)
-            if not thread.is_alive():
-                loop.close()
-        for listener in self._listeners:
-            listener.sock.close()
+        if self._thread is not None:
+            self._thread.join(5.0)
 
     # --- in the front's thread -------------------------------------------------
 
@@ -932,8 +911,7 @@ class TlsFront:
         if client.closed:
             upstream.close()
             return
-        with self._clients_lock:
-            self._clients.put(_locator(upstream.sock.getsockname()), _locator(addr))
+        self._on_forward(_locator(upstream.sock.getsockname()), _locator(addr))
         relay = _Relay(client, upstream, self._relays.discard)
         self._relays.add(relay)
         self.counts.forwarded += 1
@@ -945,6 +923,265 @@ class TlsFront:
     def _expire(self, relay: _Relay) -> None:
         self.counts.closed_on_expiry += 1
         relay.close()
+
+
+def _b64(data: bytes | None) -> str | None:
+    return None if data is None else base64.b64encode(data).decode("ascii")
+
+
+def _unb64(text: str | None) -> bytes | None:
+    return None if text is None else base64.b64decode(text)
+
+
+class TlsFront:
+    """The router's TLS front: its settings, its public endpoints and its process.
+
+    ``__init__`` reads the TLS settings and binds the public endpoints (so a bad
+    setting or an endpoint in use is an error before Zenoh starts);
+    :meth:`internal_endpoint` is what Zenoh must listen on; :meth:`start` listens
+    and serves, forwarding to Zenoh's listener on ``INTERNAL_HOST:upstream_port``;
+    :meth:`stop` closes everything.
+
+    The loop (:class:`FrontServer`) runs in a process of its own (``python -m
+    tp_common.tlsfront``, handed the listening sockets, ended with the router
+    however it ends): in the router's process it would share Python's lock with
+    the audit's reader of Zenoh's log, and each message would wait for it (2.5
+    hand-overs of the lock per message relayed, measured). ``own_process=False``
+    runs it in a thread instead (the loopback tests do).
+
+    Parameters
+    ----------
+    endpoints : the public ``tls/`` endpoints.
+    link_tls : the Zenoh config's ``transport/link/tls`` (as JSON data).
+    limits : what a pending handshake may cost.
+    log : where the front's lines go.
+
+    Raises
+    ------
+    FrontError
+        Bad TLS settings, mixed mutual and one-sided TLS, or an endpoint in use.
+    """
+
+    def __init__(
+        self,
+        endpoints: Sequence[str],
+        link_tls: dict[str, object],
+        limits: FrontLimits,
+        log: logging.Logger,
+        *,
+        own_process: bool = True,
+    ) -> None:
+        self.limits = limits
+        self._log = log
+        self._own_process = own_process
+        self.pki = InternalPki()
+        parsed = [TlsEndpoint.parse(e) for e in endpoints]
+        settings = [ServerTls.resolve(e, link_tls, limits) for e in parsed]
+        if len({(t.mtls, t.close_on_expiry) for t in settings}) > 1:
+            # One internal listener serves them all, with one setting.
+            raise FrontError("the TLS endpoints differ in enable_mtls or close_link_on_expiration")
+        self._tls = settings
+        contexts = [server_context(t) for t in settings]  # checked here, made again there
+        sockets: list[socket.socket] = []
+        try:
+            for ep in parsed:
+                sockets.append(_bind(ep))
+        except FrontError:
+            for sock in sockets:
+                sock.close()
+            raise
+        self._listeners = [
+            _Listener(sock, ctx, t, _ca_expiry(t.ca_pem))
+            for sock, ctx, t in zip(sockets, contexts, settings, strict=True)
+        ]
+        #: The public endpoints as bound (a port 0 replaced by the one given).
+        self.bound = [_locator(sock.getsockname()) for sock in sockets]
+        self._clients: LruDict[str, str] = LruDict(MAX_REMEMBERED)
+        self._clients_lock = threading.Lock()
+        self._server: FrontServer | None = None
+        self._child: subprocess.Popen[bytes] | None = None
+        self._reader: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._final: FrontCounts | None = None
+
+    @property
+    def counts(self) -> FrontCounts:
+        """What the front did: live in a thread, as it stopped in its own process."""
+        if self._server is not None:
+            return self._server.counts
+        return self._final or FrontCounts()
+
+    def internal_endpoint(self, port: int) -> str:
+        """Zenoh's internal TLS listen endpoint on ``port``."""
+        opts = self.pki.listener_options(self._tls[0].mtls, self._tls[0].close_on_expiry)
+        return f"tls/{INTERNAL_HOST}:{port}#{opts}"
+
+    def client_of(self, locator: str) -> str | None:
+        """The client's address (``tls/HOST:PORT``) behind the loopback connection
+        whose front end is ``locator`` (a Zenoh link's ``dst``), if it is one of ours."""
+        with self._clients_lock:
+            return self._clients.get(locator)
+
+    def _remember(self, front_end: str, client: str) -> None:
+        with self._clients_lock:
+            self._clients.put(front_end, client)
+
+    def start(self, upstream_port: int) -> None:
+        """Listen on the public endpoints and serve them, forwarding to Zenoh on
+        ``upstream_port``. Call it from a thread that lives as long as the front
+        (the main thread): the front's process ends with that thread.
+
+        Raises
+        ------
+        FrontError
+            An endpoint was taken since it was bound, or the front's process
+            did not start.
+        """
+        for listener, ep in zip(self._listeners, self.bound, strict=True):
+            try:
+                listener.sock.listen(LISTEN_BACKLOG)
+            except OSError as exc:
+                raise FrontError(f"cannot listen on {ep}: {exc.strerror}") from None
+        if not self._own_process:
+            self._server = FrontServer(
+                self._listeners, self.pki, self.limits, upstream_port, self._log, self._remember
+            )
+            self._server.start()
+            return
+        ca_pem, ca_key_pem = self.pki.ca_pems()
+        spec = {
+            "upstream_port": upstream_port,
+            "limits": dataclasses.asdict(self.limits),
+            "ca_pem": _b64(ca_pem),
+            "ca_key_pem": _b64(ca_key_pem),
+            "log_level": self._log.getEffectiveLevel(),
+            "listeners": [
+                {
+                    "fd": listener.sock.fileno(),
+                    "ca_pem": _b64(t.ca_pem),
+                    "cert_pem": _b64(t.cert_pem),
+                    "key_pem": _b64(t.key_pem),
+                    "mtls": t.mtls,
+                    "close_on_expiry": t.close_on_expiry,
+                    "handshake_timeout_s": t.handshake_timeout_s,
+                }
+                for listener, t in zip(self._listeners, self._tls, strict=True)
+            ],
+        }
+        fds = [listener.sock.fileno() for listener in self._listeners]
+        for fd in fds:
+            os.set_inheritable(fd, True)
+        self._child = subprocess.Popen(
+            [sys.executable, "-m", "tp_common.tlsfront"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            pass_fds=fds,
+            preexec_fn=die_with_parent(),  # between fork and exec: prctl and getppid only
+        )
+        assert self._child.stdin is not None
+        self._child.stdin.write(json.dumps(spec).encode() + b"\n")
+        self._child.stdin.flush()
+        self._reader = threading.Thread(target=self._read_child, name="tls-front-out", daemon=True)
+        self._reader.start()
+        if not self._ready.wait(CHILD_START_S) or self._child.poll() is not None:
+            self.stop()
+            raise FrontError("the TLS front's process did not start (its error is above)")
+
+    def _read_child(self) -> None:
+        child = self._child
+        assert child is not None and child.stdout is not None
+        for raw in child.stdout:
+            kind, _, rest = raw.decode("utf-8", "replace").rstrip("\n").partition(" ")
+            if kind == "forward":
+                front_end, _, client = rest.partition(" ")
+                self._remember(front_end, client)
+            elif kind == "ready":
+                self._ready.set()
+            elif kind == "counts":
+                data = json.loads(rest)
+                self._final = FrontCounts(**data)
+
+    def stop(self) -> None:
+        """Stop serving and close every connection."""
+        if self._server is not None:
+            self._server.stop()
+        child = self._child
+        if child is not None:
+            assert child.stdin is not None
+            try:
+                child.stdin.close()  # the front's process ends at the end of its input
+            except OSError:
+                pass
+            try:
+                child.wait(CHILD_STOP_S)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+            if self._reader is not None:
+                self._reader.join(CHILD_STOP_S)
+        for listener in self._listeners:
+            listener.sock.close()
+
+
+def _child_main() -> int:
+    """``python -m tp_common.tlsfront``: the front's process, started by
+    :meth:`TlsFront.start` (its specification on the first line of stdin, the
+    listening sockets inherited). It writes ``ready``, then ``forward FRONT_END
+    CLIENT`` for each client forwarded, and ``counts JSON`` as it ends, which it
+    does at the end of its stdin or on SIGTERM (SIGINT is the router's)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    spec = json.loads(sys.stdin.buffer.readline())
+    logging.basicConfig(
+        level=int(spec["log_level"]),
+        format="%(asctime)s tp-router %(levelname)s %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+    )
+    log = logging.getLogger("tp-router")
+    limits = FrontLimits(**spec["limits"])
+    pki = InternalPki(_unb64(spec["ca_pem"]), _unb64(spec["ca_key_pem"]))
+    listeners = []
+    for item in spec["listeners"]:
+        tls = ServerTls(
+            _unb64(item["ca_pem"]),
+            _unb64(item["cert_pem"]) or b"",
+            _unb64(item["key_pem"]) or b"",
+            bool(item["mtls"]),
+            bool(item["close_on_expiry"]),
+            float(item["handshake_timeout_s"]),
+        )
+        sock = socket.socket(fileno=int(item["fd"]))
+        sock.setblocking(False)
+        listeners.append(_Listener(sock, server_context(tls), tls, _ca_expiry(tls.ca_pem)))
+    out_lock = threading.Lock()
+
+    def say(line: str) -> None:
+        with out_lock:
+            sys.stdout.write(line + "\n")
+            sys.stdout.flush()
+
+    server = FrontServer(
+        listeners,
+        pki,
+        limits,
+        int(spec["upstream_port"]),
+        log,
+        lambda front_end, client: say(f"forward {front_end} {client}"),
+    )
+
+    def wait_for_the_end() -> None:
+        sys.stdin.buffer.read()  # returns at the router's close, or its end
+        server.stop()
+
+    threading.Thread(target=wait_for_the_end, name="tls-front-input", daemon=True).start()
+    signal.signal(signal.SIGTERM, lambda _sig, _frame: server.stop())
+    say("ready")
+    started_cpu_s = time.process_time()
+    server.run()
+    counts = dataclasses.asdict(server.counts)
+    counts["cpu_s"] = time.process_time() - started_cpu_s  # serving only, not starting
+    say("counts " + json.dumps(counts))
+    return 0
 
 
 def _peer_identity(sock: ssl.SSLSocket) -> tuple[str | None, datetime.datetime | None]:
@@ -1000,3 +1237,7 @@ __all__ = [
     "TlsFront",
     "tls_listen_endpoints",
 ]
+
+
+if __name__ == "__main__":
+    sys.exit(_child_main())

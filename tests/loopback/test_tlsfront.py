@@ -88,7 +88,8 @@ def make_front(ca_dir: Path, tmp_path: Path) -> Iterator[MakeFront]:
             "enable_mtls": True,
             "close_link_on_expiration": True,
         }
-        front = TlsFront(["tls/127.0.0.1:0"], link, limits or FrontLimits(), LOG)
+        # In a thread (its counts live): the same loop the router runs in a process of its own.
+        front = TlsFront(["tls/127.0.0.1:0"], link, limits or FrontLimits(), LOG, own_process=False)
         made.append(front)
         up = Upstream(front, tmp_path)
         front.start(up.port)
