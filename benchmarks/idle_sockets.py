@@ -76,7 +76,7 @@ from pathlib import Path
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # for _proc alone
-from _proc import cpu_s, free_port
+from _proc import cpu_s, descendants, free_port
 
 sys.path.pop(0)
 
@@ -303,10 +303,11 @@ def reflood_trials(
     return times
 
 
-def relay_cost(router: Router, rate_hz: float, seconds: float) -> tuple[float, list[float]]:
-    """The router's CPU time per message (s) while a client puts ``rate_hz``
-    messages a second for ``seconds`` to another's subscriber through it, and each
-    message's latency from put to delivery (s)."""
+def relay_cost(router: Router, rate_hz: float, seconds: float) -> tuple[float, float, list[float]]:
+    """The router's CPU time per message (s), its TLS front's process included,
+    and the front's part of it, while a client puts ``rate_hz`` messages a second
+    for ``seconds`` to another's subscriber through it, and each message's
+    latency from put to delivery (s)."""
     sub_s, pub_s = _client(router, router.echo_config), _client(router)
     latencies: list[float] = []
 
@@ -318,17 +319,21 @@ def relay_cost(router: Router, rate_hz: float, seconds: float) -> tuple[float, l
         sub_s.declare_subscriber(PING, on_ping)
         pub = pub_s.declare_publisher(PING)
         time.sleep(1.0)  # the subscription known at the router
-        c0, t0, sent = cpu_s(router.proc.pid), time.monotonic(), 0
+        helpers = descendants(router.proc.pid)  # the TLS front's process, if any
+        c0, h0 = cpu_s(router.proc.pid), sum(cpu_s(p) for p in helpers)
+        t0, sent = time.monotonic(), 0
         while (now := time.monotonic()) - t0 < seconds:
             pub.put(time.perf_counter_ns().to_bytes(8, "little") + bytes(192))
             sent += 1
             time.sleep(max(0.0, t0 + sent / rate_hz - now))
         time.sleep(0.5)
-        cpu_per_msg_s = (cpu_s(router.proc.pid) - c0) / max(sent, 1)
+        front_s = sum(cpu_s(p) for p in helpers) - h0
+        cpu_per_msg_s = (cpu_s(router.proc.pid) - c0 + front_s) / max(sent, 1)
     finally:
         pub_s.close()
         sub_s.close()
-    return cpu_per_msg_s, latencies[len(latencies) // 10 :]  # past the first second
+    # Past the first second.
+    return cpu_per_msg_s, front_s / max(sent, 1), latencies[len(latencies) // 10 :]
 
 
 def reconnect_s(
@@ -404,16 +409,23 @@ def run(variant: str, limits: str, plan: Plan, tmp: Path) -> dict[str, object]:
         base: float | None = None
         print(f"{variant} router, {limits} limits ({router.endpoint}):", flush=True)
         if plan.relay_rate_hz > 0:  # first: on a router no flood has touched yet
-            cpu_per_msg_s, lat = relay_cost(router, plan.relay_rate_hz, plan.relay_s)
+            cpu_per_msg_s, front_per_msg_s, lat = relay_cost(
+                router, plan.relay_rate_hz, plan.relay_s
+            )
             a = np.array(lat) * 1e3
             print(
                 f"  {'relay':22s} {f'{plan.relay_rate_hz:g}/s':10s} router CPU "
                 f"{cpu_per_msg_s * 1e6:.0f} us/message ({cpu_per_msg_s * plan.relay_rate_hz:.1%}"
-                f" of a core); latency median {np.median(a):.2f} ms  p99 "
-                f"{np.percentile(a, 99):.2f} ms  ({len(a)} messages)",
+                f" of a core; the TLS front's process {front_per_msg_s * 1e6:.0f} us of it);"
+                f" latency median {np.median(a):.2f} ms  p99 {np.percentile(a, 99):.2f} ms"
+                f"  ({len(a)} messages)",
                 flush=True,
             )
-            out["relay"] = {"cpu_per_message_s": cpu_per_msg_s, "latency_s": lat}
+            out["relay"] = {
+                "cpu_per_message_s": cpu_per_msg_s,
+                "front_cpu_per_message_s": front_per_msg_s,
+                "latency_s": lat,
+            }
         for n in plan.counts:
             flood = Flood(router.port, n)
             time.sleep(0.5)
