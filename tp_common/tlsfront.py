@@ -13,8 +13,10 @@ limit per source address does not help against many addresses.
 
 What
 ----
-``tp-router`` listens on its TLS endpoints itself (asyncio and OpenSSL, one
-thread). Every connection's handshake runs on its own, with its own timeout;
+``tp-router`` listens on its TLS endpoints itself: a process of its own,
+started by the router and ended with it (:class:`TlsFront`), runs one loop
+(:class:`FrontServer`: asyncio's, over OpenSSL's non-blocking sockets). Every
+connection's handshake runs on its own, with its own timeout;
 one that fails, times out or is dropped costs nothing but its socket. Only a
 connection whose handshake completed (with a certificate of the run's CA, under
 mutual TLS) is forwarded, over a second TLS connection on loopback, to Zenoh's
