@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from conftest import wait_until
 from test_router import stop_ok, tls_router_at
 from test_security import certs
 
@@ -163,3 +164,29 @@ def test_failed_handshakes_without_a_certificate_cost_nothing(
     assert refused, "the router must refuse a client without a certificate"
     assert took <= JOIN_BOUND_S, f"a new session took {took:.1f} s after {FLOOD} failed handshakes"
     assert proc.poll() is None
+
+
+def _children(pid: int) -> list[int]:
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def _gone(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return True
+    return state == "Z"
+
+
+def test_the_tls_front_ends_with_the_router_however_it_ends(certs: Path) -> None:
+    with tls_router_at(certs / "router.json5") as (ep, proc):
+        port = int(ep.rsplit(":", 1)[1])
+        wait_until(lambda: _children(proc.pid), 20, "the TLS front's process")
+        (front,) = _children(proc.pid)
+        proc.kill()  # no clean-up runs
+        proc.wait()
+        wait_until(lambda: _gone(front), 15, "the TLS front to end with the router")
+    # Its port is free for the next router: nothing of the first holds it.
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))
