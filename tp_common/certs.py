@@ -75,15 +75,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import zenoh
 from cryptography import x509
 from cryptography.exceptions import UnsupportedAlgorithm
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.hazmat.primitives.asymmetric.types import CertificatePublicKeyTypes
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-from tp_common.cli import EXIT_USAGE
 
 #: The identities of a run, as common names; the router's ACL names the last three.
 IDENTITIES = ("router", "remote", "channel", "operator")
@@ -571,6 +568,8 @@ def identity_zenoh_config(template: Path, tls_keys: Sequence[str], files: Sequen
     CertsError
         The template is not a valid Zenoh config.
     """
+    import zenoh  # here: tp-router's TLS front issues certificates without it
+
     try:
         conf = zenoh.Config.from_file(str(template))
     except zenoh.ZError as exc:
@@ -784,6 +783,9 @@ def _add_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console script ``tp-certs``: ``tp-certs OUTDIR ...`` or ``tp-certs add OUTDIR NAME...``."""
+    # Here: tp-router's TLS front issues certificates without the run's config.
+    from tp_common.cli import EXIT_USAGE
+
     args_in = list(sys.argv[1:] if argv is None else argv)
     try:
         # "add" is dispatched by hand: an argparse subcommand would make the
